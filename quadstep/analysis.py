@@ -1,0 +1,74 @@
+"""Evaluating one genome closely: re-runs, held-out starts, recorded trajectories.
+
+Training keeps no trajectories; this module re-runs a genome with the analysis
+path (``rollout.make_rollout(record=True)``) from a batch of starts and returns
+numpy Summary and Trajectory arrays with a leading start axis.  One compiled
+function serves every use, as long as the number of starts is the same
+(``Analyser.n``): fewer starts are padded by repeating the last one.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadstep import evolve, rollout, success
+
+if TYPE_CHECKING:
+    from quadstep.config import Config
+    from quadstep.world import World
+
+
+class Evaluation(NamedTuple):
+    """Numpy results from n starts: summary fields (n,), trajectory fields (n, T, ...)."""
+
+    summary: rollout.Summary
+    trajectory: rollout.Trajectory
+
+    @property
+    def success(self) -> np.ndarray:
+        return success.episode_success(self.summary)
+
+
+class Analyser:
+    """Jitted analysis rollouts of one genome from up to ``n`` starts."""
+
+    def __init__(self, world: World, cfg: Config, n: int | None = None):
+        from quadstep._mjx import mjx
+
+        self.world, self.cfg = world, cfg
+        self.n = n or max(cfg.success.heldout_starts, cfg.rollout.n_starts)
+        self.mx = mjx.put_model(world.model)
+        one = rollout.make_rollout(world, cfg, record=True)
+        self._run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
+
+    def evaluate(self, genome, starts: rollout.Start) -> Evaluation:
+        k = int(starts.qpos.shape[0])
+        if k > self.n:
+            raise ValueError(f"{k} starts but this Analyser was built for at most {self.n}")
+        pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], self.n - k, axis=0)])  # noqa: E731
+        padded = jax.tree.map(pad, starts)
+        s, t = self._run(self.mx, jnp.asarray(genome, jnp.float32), padded)
+        cut = lambda x: np.asarray(x)[:k]  # noqa: E731
+        return Evaluation(jax.tree.map(cut, s), jax.tree.map(cut, t))
+
+    def heldout_starts(self, seed: int) -> rollout.Start:
+        """The held-out starts of a seed: from its ``heldout`` key, never used in training."""
+        keys = evolve.run_keys(seed)
+        return rollout.sample_starts(self.world, self.cfg, keys.heldout, self.cfg.success.heldout_starts)
+
+    def training_starts(self, seed: int, generation: int) -> rollout.Start:
+        """The K starts a generation of a seed was scored from."""
+        keys = evolve.run_keys(seed)
+        _, k_starts, _ = evolve.generation_keys(keys, generation)
+        return rollout.sample_starts(self.world, self.cfg, k_starts, self.cfg.rollout.n_starts)
+
+    def fitness(self, genome, starts: rollout.Start) -> tuple[float, np.ndarray]:
+        """(aggregate E, per-start E) of a genome from these starts."""
+        ev = self.evaluate(genome, starts)
+        per = ev.summary.fitness
+        agg = float(rollout.aggregate(self.cfg, jnp.asarray(per)[None])[0])
+        return agg, per

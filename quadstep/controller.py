@@ -1,0 +1,87 @@
+"""The controller: sensors -> ANN -> (Feed, b) -> CPG -> joint targets.
+
+One call of ``step`` is one control step.  The ANN inputs (section 3.2) are read
+from the MJCF's torso sensors and scaled into about [-1, 1], the range in which
+the T = 0.2 sigmoid is not saturated for small weights:
+
+    0  goal distance  D / D0                  (D0: the start's distance)
+    1  goal angle     atan2(y, x) of the goal in the torso frame / pi
+    2  step distance  (x_step - x_torso) / D0, clipped to [-1, 1]; < 0 past it
+    3-6 joint-1 angle of FL, FR, HL, HR / its range limit (50 deg)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadstep import ann, cpg
+from quadstep import constants as C
+from quadstep.world import World
+
+
+class Observation(NamedTuple):
+    """What the torso's sensors report (all from one sensordata vector).
+
+    goal_local (3,): goal in the torso frame (m).  step_dx: torso x minus step
+    face x (m).  j1 (4,): joint-1 angles (rad).  up_z: z of the torso's up axis.
+    pos (3,): torso position (m).  heading (3,): torso x axis, world frame.
+    """
+
+    goal_local: jax.Array
+    step_dx: jax.Array
+    j1: jax.Array
+    up_z: jax.Array
+    pos: jax.Array
+    heading: jax.Array
+
+
+def observe(world: World, sensordata: jax.Array) -> Observation:
+    s = world.sensor
+    j1 = jnp.concatenate([sensordata[s[name]] for name in C.J1_NAMES])
+    return Observation(
+        goal_local=sensordata[s[C.SENSOR_GOAL]],
+        step_dx=sensordata[s[C.SENSOR_STEP]][0],
+        j1=j1,
+        up_z=sensordata[s[C.SENSOR_UP]][2],
+        pos=sensordata[s[C.SENSOR_POS]],
+        heading=sensordata[s[C.SENSOR_HEADING]],
+    )
+
+
+def ann_inputs(world: World, obs: Observation) -> jax.Array:
+    """The 7 scaled ANN inputs (see the module docstring)."""
+    d0 = world.start_distance
+    goal_xy = obs.goal_local[:2]
+    return jnp.concatenate(
+        [
+            jnp.linalg.norm(goal_xy)[None] / d0,
+            jnp.arctan2(goal_xy[1], goal_xy[0])[None] / jnp.pi,
+            jnp.clip(-obs.step_dx / d0, -1.0, 1.0)[None],
+            obs.j1 / jnp.asarray(world.j1_limit, obs.j1.dtype),
+        ]
+    )
+
+
+def step(
+    world: World,
+    ann_cfg: ann.ANNConfig,
+    cpg_cfg: cpg.CPGConfig,
+    params: ann.ANNParams,
+    cpg_state: cpg.CPGState,
+    obs: Observation,
+) -> tuple[cpg.CPGState, jax.Array, jax.Array]:
+    """One control step.
+
+    Returns:
+      new CPG state; ctrl (12,), target angles (rad) clipped to the actuator
+      ranges; and the ANN outputs (16,) for analysis.
+    """
+    out = ann.forward(ann_cfg, params, ann_inputs(world, obs))
+    feed, b = ann.cpg_params(out)
+    cpg_state = cpg.step(cpg_cfg, cpg_state, feed, b, world.cfg.timestep)
+    lo, hi = world.model.actuator_ctrlrange.T
+    ctrl = jnp.clip(cpg.targets(cpg_cfg, cpg_state), lo, hi)
+    return cpg_state, ctrl, out

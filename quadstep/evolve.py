@@ -1,0 +1,307 @@
+"""Evolution: strategies (evosax) and a GA generation as one compiled function.
+
+A generation is ask -> evaluate (population x K starts, one vmapped scan) ->
+tell, jitted; ``make_block`` scans it over several generations per call, and
+the host logs between calls (the purejaxrl shape).  Every key is derived from
+the run's seed: generation g uses ``fold_in(train_key, g)`` split into named
+subkeys (ask, starts, tell), so any generation can be re-run on its own, and a
+run resumed at generation g continues exactly as it would have.
+
+evosax minimises, so strategies are told -E.  The default strategy is
+``ElitistGA``, written against evosax's population-based interface (evosax's
+SimpleGA keeps no elites and mutates with std 1.0, which made no progress here):
+the best ``elites`` genomes pass unchanged into the next generation and are
+scored again from its new starts, so a genome survives only by being good from
+many starts; the rest are children of tournament-selected parents, uniform
+crossover and Gaussian mutation on every gene.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from evosax import algorithms as ea
+from evosax.algorithms.population_based.base import (
+    Params as _PopParams,
+)
+from evosax.algorithms.population_based.base import (
+    PopulationBasedAlgorithm,
+)
+from evosax.algorithms.population_based.base import (
+    State as _PopState,
+)
+from flax import struct
+
+from quadstep import ann, rollout
+
+if TYPE_CHECKING:
+    from quadstep.config import Config
+
+
+@dataclass(frozen=True)
+class GAConfig:
+    """Attributes:
+    strategy: one of ``STRATEGIES``.
+    population: genomes per generation.
+    generations: generations of a run (generation 0 is the prior sample).
+    elites: genomes kept unchanged each generation (elitist_ga).
+    tournament: tournament size for parent selection (elitist_ga).
+    crossover_rate: chance that a gene comes from the second parent.
+    mutation_std: std of the Gaussian mutation (GAs) or of the search
+      distribution at the start (ES), in genome units.
+    generations_per_call: generations scanned in one compiled call (logging,
+      checkpoints and Ctrl-C happen between calls).
+    """
+
+    strategy: str = "elitist_ga"
+    population: int = 128
+    generations: int = 100
+    elites: int = 8
+    tournament: int = 3
+    crossover_rate: float = 0.5
+    mutation_std: float = 0.05
+    generations_per_call: int = 5
+
+
+@struct.dataclass
+class ElitistState(_PopState):
+    pass
+
+
+@struct.dataclass
+class ElitistParams(_PopParams):
+    crossover_rate: float
+    mutation_std: float
+
+
+class ElitistGA(PopulationBasedAlgorithm):
+    """Elitist GA: keep the best ``num_elites``; tournament, uniform crossover,
+    Gaussian mutation for the rest.  evosax interface (minimises)."""
+
+    def __init__(self, population_size: int, solution, num_elites: int = 8, tournament_size: int = 3):
+        super().__init__(population_size, solution)
+        if not 0 <= num_elites < population_size:
+            raise ValueError(f"ga.elites={num_elites} must be in [0, population={population_size})")
+        self._num_elites = num_elites
+        self.tournament_size = tournament_size
+
+    @property
+    def _default_params(self) -> ElitistParams:
+        return ElitistParams(crossover_rate=0.5, mutation_std=0.05)
+
+    def _init(self, key, params) -> ElitistState:
+        return ElitistState(
+            population=jnp.full((self.population_size, self.num_dims), jnp.nan),
+            fitness=jnp.full((self.population_size,), jnp.inf),
+            best_solution=jnp.full((self.num_dims,), jnp.nan),
+            best_fitness=jnp.inf,
+            generation_counter=0,
+        )
+
+    def _ask(self, key, state: ElitistState, params: ElitistParams):
+        n_child = self.population_size - self._num_elites
+        order = jnp.argsort(state.fitness)
+        elites = state.population[order[: self._num_elites]]
+        k_tour, k_cross, k_mut = jax.random.split(key, 3)
+        entrants = jax.random.randint(k_tour, (2, n_child, self.tournament_size), 0, self.population_size)
+        winners = jnp.take_along_axis(
+            entrants, jnp.argmin(state.fitness[entrants], axis=-1)[..., None], axis=-1
+        )[..., 0]
+        p1, p2 = state.population[winners[0]], state.population[winners[1]]
+        mask = jax.random.uniform(k_cross, p1.shape) < params.crossover_rate
+        children = jnp.where(mask, p2, p1)
+        children = children + params.mutation_std * jax.random.normal(k_mut, children.shape)
+        return jnp.concatenate([elites, children]), state
+
+    def _tell(self, key, population, fitness, state: ElitistState, params) -> ElitistState:
+        return state.replace(population=population, fitness=fitness)
+
+
+def _elitist(cfg: GAConfig, solution):
+    s = ElitistGA(cfg.population, solution, cfg.elites, cfg.tournament)
+    p = s.default_params.replace(crossover_rate=cfg.crossover_rate, mutation_std=cfg.mutation_std)
+    return s, p
+
+
+def _simple_ga(cfg: GAConfig, solution):
+    s = ea.SimpleGA(cfg.population, solution, std_schedule=optax.constant_schedule(cfg.mutation_std))
+    return s, s.default_params.replace(crossover_rate=cfg.crossover_rate)
+
+
+def _evosax(name: str):
+    def make(cfg: GAConfig, solution):
+        s = ea.algorithms[name](population_size=cfg.population, solution=solution)
+        p = s.default_params
+        if hasattr(p, "std_init"):
+            p = p.replace(std_init=cfg.mutation_std)
+        return s, p
+
+    return make
+
+
+STRATEGIES = {
+    "elitist_ga": _elitist,
+    "simple_ga": _simple_ga,
+    "gesmr_ga": _evosax("GESMR_GA"),
+    "samr_ga": _evosax("SAMR_GA"),
+    "mr15_ga": _evosax("MR15_GA"),
+    "cma_es": _evosax("CMA_ES"),
+    "sep_cma_es": _evosax("Sep_CMA_ES"),
+    "open_es": _evosax("Open_ES"),
+    "snes": _evosax("SNES"),
+}
+"""Strategy names for ``ga.strategy``; all but elitist_ga are evosax's own."""
+
+
+def make_strategy(cfg: GAConfig, n_genes: int):
+    """(strategy, params) for cfg.strategy; ValueError naming the valid ones."""
+    if cfg.strategy not in STRATEGIES:
+        near = difflib.get_close_matches(cfg.strategy, STRATEGIES, n=1)
+        hint = f" Did you mean {near[0]!r}?" if near else ""
+        raise ValueError(f"unknown strategy {cfg.strategy!r}; valid: {', '.join(STRATEGIES)}.{hint}")
+    try:
+        return STRATEGIES[cfg.strategy](cfg, jnp.zeros(n_genes))
+    except AssertionError as e:  # evosax checks shapes with asserts
+        raise ValueError(f"strategy {cfg.strategy!r} cannot use population={cfg.population}: {e}") from None
+
+
+class EvolveState(NamedTuple):
+    """Everything a run carries between generations.
+
+    strategy: the evosax state.  generation: the next generation's index.
+    best_genome (G,), best_fitness (E, maximised), best_generation: the best
+    genome ever scored, the generation that scored it (its starts are that
+    generation's, so re-evaluating it there gives best_fitness again).
+    """
+
+    strategy: Any
+    generation: jax.Array
+    best_genome: jax.Array
+    best_fitness: jax.Array
+    best_generation: jax.Array
+
+
+class GenMetrics(NamedTuple):
+    """Per-generation figures (scalars), fitness is E (higher is better)."""
+
+    generation: jax.Array
+    best: jax.Array
+    mean: jax.Array
+    std: jax.Array
+    best_ever: jax.Array
+    best_final_distance: jax.Array
+    best_reached: jax.Array
+    reached: jax.Array
+    fallen: jax.Array
+    unstable: jax.Array
+
+
+class Keys(NamedTuple):
+    """The run's named keys: init (prior sample), train (generations), heldout
+    (success judged on starts that training never saw)."""
+
+    init: jax.Array
+    train: jax.Array
+    heldout: jax.Array
+
+
+def run_keys(seed: int) -> Keys:
+    return Keys(*jax.random.split(jax.random.key(seed), 3))
+
+
+def generation_keys(keys: Keys, generation) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(ask, starts, tell) keys of one generation."""
+    k_ask, k_starts, k_tell = jax.random.split(jax.random.fold_in(keys.train, generation), 3)
+    return k_ask, k_starts, k_tell
+
+
+class Evolver:
+    """Builds the jitted pieces of a run for one world and config.
+
+    ``init()`` makes generation 0's state; ``block(mx, state, n_total)`` runs
+    ``ga.generations_per_call`` generations (those at or past n_total are
+    skipped, so the last block needs no second compilation) and returns the
+    state and stacked GenMetrics.
+    """
+
+    def __init__(self, world, cfg: Config, seed: int, sharding=None, replicated=None):
+        self.world, self.cfg = world, cfg
+        self.replicated = replicated
+        self.keys = run_keys(seed)
+        self.strategy, self.params = make_strategy(cfg.ga, cfg.ann.n_genes)
+        self.population_based = isinstance(self.strategy, PopulationBasedAlgorithm)
+        self.evaluate = rollout.make_evaluate(world, cfg, sharding)
+        self.block = jax.jit(self._block)
+
+    def init(self) -> EvolveState:
+        cfg = self.cfg
+        k_sample, k_state = jax.random.split(self.keys.init)
+        genomes = ann.sample(cfg.ann, k_sample, cfg.ga.population)
+        genomes = genomes.at[0].set(ann.prior_mean(cfg.ann))
+        if self.population_based:
+            inf = jnp.full((cfg.ga.population,), jnp.inf)
+            sstate = self.strategy.init(k_state, genomes, inf, self.params)
+        else:
+            sstate = self.strategy.init(k_state, ann.prior_mean(cfg.ann), self.params)
+        return EvolveState(
+            strategy=sstate,
+            generation=jnp.array(0, jnp.int32),
+            best_genome=genomes[0],
+            best_fitness=jnp.array(-jnp.inf, jnp.float32),
+            best_generation=jnp.array(-1, jnp.int32),
+        )
+
+    def starts(self, generation) -> rollout.Start:
+        _, k_starts, _ = generation_keys(self.keys, generation)
+        return rollout.sample_starts(self.world, self.cfg, k_starts, self.cfg.rollout.n_starts)
+
+    def _generation(self, mx, es: EvolveState) -> tuple[EvolveState, GenMetrics]:
+        k_ask, _, k_tell = generation_keys(self.keys, es.generation)
+        asked, sstate = self.strategy.ask(k_ask, es.strategy, self.params)
+        if self.population_based:
+            # generation 0 scores the prior sample that init() stored
+            asked = jnp.where(es.generation == 0, es.strategy.population, asked)
+        summary = self.evaluate(mx, asked, self.starts(es.generation))
+        fit = rollout.aggregate(self.cfg, summary.fitness)
+        sstate, _ = self.strategy.tell(k_tell, asked, -fit, sstate, self.params)
+        i = jnp.argmax(fit)
+        better = fit[i] > es.best_fitness
+        es = EvolveState(
+            strategy=sstate,
+            generation=es.generation + 1,
+            best_genome=jnp.where(better, asked[i], es.best_genome),
+            best_fitness=jnp.where(better, fit[i], es.best_fitness),
+            best_generation=jnp.where(better, es.generation, es.best_generation),
+        )
+        m = GenMetrics(
+            generation=es.generation - 1,
+            best=fit[i],
+            mean=fit.mean(),
+            std=fit.std(),
+            best_ever=es.best_fitness,
+            best_final_distance=summary.final_distance[i].mean(),
+            best_reached=summary.reached[i].mean(),
+            reached=summary.reached.mean(),
+            fallen=summary.fallen.mean(),
+            unstable=summary.unstable.sum(),
+        )
+        return es, m
+
+    def _block(self, mx, es: EvolveState, n_total) -> tuple[EvolveState, GenMetrics]:
+        def one(es, _):
+            def skip(es):
+                _, m = jax.eval_shape(self._generation, mx, es)
+                return es, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
+
+            return jax.lax.cond(es.generation < n_total, lambda e: self._generation(mx, e), skip, es)
+
+        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
+        if self.replicated is not None:
+            # the state leaves as it came (replicated), so the next call needs no other compile
+            es = jax.lax.with_sharding_constraint(es, self.replicated)
+        return es, m

@@ -1,0 +1,206 @@
+"""The MuJoCo world: the quadruped, the step and the goal, compiled from MJCF.
+
+``load(cfg)`` reads ``assets/mjcf/scene.xml`` (or ``cfg.mjcf``), sizes and places
+the step and the goal from the config, and compiles it.  The step's height is
+``cfg.step_height_ratio`` times leg B's length, where the length is measured in
+the compiled model (joint 3's anchor to the foot centre), so the paper's "one
+quarter of leg B" holds whatever leg the MJCF describes.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from quadstep import constants as C
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Where things are and how the physics is stepped (the paper leaves all open).
+
+    Attributes:
+      mjcf: scene file; empty for the packaged ``assets/mjcf/scene.xml``.
+      step_height_ratio: step height / leg B length (the paper: 1/4).
+      step_x: x of the step's front face (m); the creature starts at x = 0.
+      step_depth, step_width: extent of the step platform along x and y (m).
+      goal_x, goal_y: the goal, on top of the step (m).
+      goal_radius: the torso within this horizontal distance of the goal has
+        reached it (m): about one body length.
+      timestep: physics step (s); the controller runs every step.
+      iterations, ls_iterations: constraint solver iterations (MJX speed; see
+        docs/performance.md for what lower values cost).
+      joint_limits: keep the joint range constraints (the servo targets are
+        already clipped to the ranges, so they bind only under large loads).
+    """
+
+    mjcf: str = ""
+    step_height_ratio: float = 0.25
+    step_x: float = 0.8
+    step_depth: float = 3.0
+    step_width: float = 3.0
+    goal_x: float = 1.6
+    goal_y: float = 0.0
+    goal_radius: float = 0.2
+    timestep: float = 0.01
+    iterations: int = 1
+    ls_iterations: int = 4
+    joint_limits: bool = True
+
+
+class WorldError(ValueError):
+    """The world cannot be built from this config or MJCF."""
+
+
+@dataclass(frozen=True)
+class World:
+    """A compiled world and what the controller and analysis need to read it.
+
+    Attributes:
+      cfg: the config it was built from.
+      model: the compiled MuJoCo model.
+      leg_b_length: joint 3 to foot centre (m).
+      step_height: top of the step above the floor (m).
+      start_pos: torso start position (3,) (m).
+      sensor: name -> slice into sensordata.
+    """
+
+    cfg: WorldConfig
+    model: mujoco.MjModel
+    leg_b_length: float
+    step_height: float
+    start_pos: np.ndarray
+    sensor: dict[str, slice] = field(default_factory=dict)
+
+    @property
+    def goal(self) -> np.ndarray:
+        return np.array([self.cfg.goal_x, self.cfg.goal_y, self.step_height])
+
+    @property
+    def start_distance(self) -> float:
+        return float(np.linalg.norm(self.goal[:2] - self.start_pos[:2]))
+
+    def ids(self, objtype: mujoco.mjtObj, names) -> np.ndarray:
+        return np.array([mujoco.mj_name2id(self.model, objtype, n) for n in names])
+
+    @property
+    def j1_qpos_adr(self) -> np.ndarray:
+        jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J1_NAMES)
+        return self.model.jnt_qposadr[jid]
+
+    @property
+    def j1_limit(self) -> np.ndarray:
+        """Upper range limit of each leg's joint 1 (rad), (4,)."""
+        jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J1_NAMES)
+        return self.model.jnt_range[jid, 1].copy()
+
+    @property
+    def j2_qpos_adr(self) -> np.ndarray:
+        jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J2_NAMES)
+        return self.model.jnt_qposadr[jid]
+
+    @property
+    def foot_geoms(self) -> np.ndarray:
+        return self.ids(mujoco.mjtObj.mjOBJ_GEOM, C.FOOT_GEOMS)
+
+
+def mjcf_path(cfg: WorldConfig) -> Path:
+    return Path(cfg.mjcf) if cfg.mjcf else C.SCENE_XML
+
+
+def _spec(path: Path) -> mujoco.MjSpec:
+    if not path.is_file():
+        raise WorldError(
+            f"MJCF file {path} does not exist; set world.mjcf to a scene file or "
+            "leave it empty for the packaged assets/mjcf/scene.xml."
+        )
+    try:
+        return mujoco.MjSpec.from_file(os.fspath(path))
+    except Exception as e:  # MuJoCo raises ValueError with file and line
+        raise WorldError(f"MJCF file {path} does not parse: {e}") from None
+
+
+def _leg_b_length(model: mujoco.MjModel) -> float:
+    """Distance from FL's joint 3 anchor to its foot site, in leg B's frame."""
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "FL_j3")
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "FL_foot")
+    if jid < 0 or sid < 0:
+        raise WorldError("the MJCF has no joint FL_j3 or site FL_foot (see constants.py)")
+    if model.site_bodyid[sid] != model.jnt_bodyid[jid]:
+        raise WorldError("site FL_foot must be on the body that joint FL_j3 moves (leg B)")
+    return float(np.linalg.norm(model.site_pos[sid] - model.jnt_pos[jid]))
+
+
+def check(cfg: WorldConfig) -> None:
+    """Raise WorldError for a config no world can be built from."""
+    if not cfg.step_height_ratio > 0:
+        raise WorldError(
+            f"world.step_height_ratio={cfg.step_height_ratio} must be > 0 "
+            "(the step's height as a fraction of leg B; the paper uses 0.25)."
+        )
+    if cfg.step_height_ratio > 0.9:
+        raise WorldError(
+            f"world.step_height_ratio={cfg.step_height_ratio}: a step that high "
+            "(> 0.9 leg B) is above the hips; the legs cannot reach its top."
+        )
+    if not cfg.step_x > 0.3:
+        raise WorldError(f"world.step_x={cfg.step_x} must be > 0.3 m (in front of the torso)")
+    if not cfg.goal_x > cfg.step_x:
+        raise WorldError(f"world.goal_x={cfg.goal_x} must lie beyond the step (step_x={cfg.step_x})")
+    if cfg.goal_x >= cfg.step_x + cfg.step_depth:
+        raise WorldError("world.goal_x must lie on the step: < step_x + step_depth")
+    if not (cfg.timestep > 0 and cfg.goal_radius > 0):
+        raise WorldError("world.timestep and world.goal_radius must be > 0")
+    if cfg.iterations < 1 or cfg.ls_iterations < 1:
+        raise WorldError("world.iterations and world.ls_iterations must be >= 1")
+
+
+def load(cfg: WorldConfig | None = None) -> World:
+    """Build the world: parse the MJCF, place step and goal, compile."""
+    cfg = cfg or WorldConfig()
+    check(cfg)
+    spec = _spec(mjcf_path(cfg))
+    try:
+        base = spec.compile()
+    except Exception as e:
+        raise WorldError(f"MJCF file {mjcf_path(cfg)} does not compile: {e}") from None
+    leg_b = _leg_b_length(base)
+    height = cfg.step_height_ratio * leg_b
+
+    step = spec.geom(C.STEP_GEOM)
+    if step is None:
+        raise WorldError(f"the MJCF has no geom named {C.STEP_GEOM!r}")
+    step.size = [cfg.step_depth / 2, cfg.step_width / 2, height / 2]
+    step.pos = [cfg.step_x + cfg.step_depth / 2, 0.0, height / 2]
+    spec.site(C.STEP_EDGE_SITE).pos = [cfg.step_x, 0.0, 0.0]
+    spec.site(C.GOAL_SITE).pos = [cfg.goal_x, cfg.goal_y, height]
+    spec.site(C.GOAL_SITE).size = [cfg.goal_radius, 0.002, 0.0]
+    spec.option.timestep = cfg.timestep
+    spec.option.iterations = cfg.iterations
+    spec.option.ls_iterations = cfg.ls_iterations
+    if not cfg.joint_limits:
+        for j in spec.joints:
+            if j.type == mujoco.mjtJoint.mjJNT_HINGE:
+                j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    model = spec.compile()
+
+    sensor = {}
+    for i in range(model.nsensor):
+        adr, dim = model.sensor_adr[i], model.sensor_dim[i]
+        sensor[mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SENSOR, i)] = slice(adr, adr + dim)
+    for name in (C.SENSOR_GOAL, C.SENSOR_STEP, C.SENSOR_UP, C.SENSOR_POS, C.SENSOR_HEADING):
+        if name not in sensor:
+            raise WorldError(f"the MJCF has no sensor named {name!r} (see constants.py)")
+    torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, C.TORSO_BODY)
+    return World(
+        cfg=cfg,
+        model=model,
+        leg_b_length=leg_b,
+        step_height=height,
+        start_pos=model.body_pos[torso].copy(),
+        sensor=sensor,
+    )
