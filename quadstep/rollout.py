@@ -97,7 +97,8 @@ class Summary(NamedTuple):
     fitness: E of eq (9).  final_distance: torso-goal distance when the episode
     ended (goal reached, fall, or time out) (m).  min_distance (m).  reached:
     the torso came within the goal radius.  fallen: tilted past the limit
-    before reaching the goal.  unstable: the physics went non-finite.
+    before reaching the goal.  unstable: the physics went non-finite or past
+    sane bounds (``_sane``); the episode stopped there and scores 0, the worst E.
     crossed: every foot has been beyond the step's face.  steps_to_goal,
     steps_to_cross: step index (-1: never).  foot_on_step: step index when each
     foot first touched the top of the step (-1: never), (4,).
@@ -152,6 +153,19 @@ class _Carry(NamedTuple):
     crossed: jax.Array  # (4,) bool
     steps_to_goal: jax.Array
     foot_on_step: jax.Array  # (4,) int
+
+
+MAX_SPEED = 100.0
+"""Largest sane |qvel| (m/s or rad/s); beyond it the integration has blown up."""
+MAX_EXTENT = 50.0
+"""Largest sane distance of the torso from the origin (m)."""
+
+
+def _sane(d) -> jax.Array:
+    """The state is finite and within bounds a walking creature can reach."""
+    finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
+    bounded = (jnp.abs(d.qvel).max() < MAX_SPEED) & (jnp.abs(d.qpos[:3]).max() < MAX_EXTENT)
+    return finite & bounded
 
 
 def _contact_maps(world: World, mx) -> tuple[np.ndarray, np.ndarray]:
@@ -218,18 +232,17 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
             dist = jnp.linalg.norm(to_goal)
             cos_a = fitness.heading_cos(obs.heading[:2], to_goal)
 
-            # Is the episode still running at this state?
-            finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
+            # Is the episode still running at this state?  (c.unstable: the physics
+            # blew up at an earlier step and has been frozen since.)
             upright = obs.up_z >= fcfg.min_up_z
             running = c.alive & ~(c.reached & end_at_goal)
-            alive = c.alive & finite & upright
+            alive = c.alive & ~c.unstable & upright
             active = running & alive
             reached_now = active & (dist < radius) & ~c.reached
             reached = c.reached | reached_now
             r = jnp.where(active, fitness.step_reward(fcfg, dist, cos_a), 0.0)
             if end_at_goal:
                 r = jnp.where(reached & alive, fcfg.cap, r)
-            r = jnp.where(finite, r, 0.0)
 
             # Feet: beyond the step face; first touch of the step's top.
             contact = d._impl.contact
@@ -243,13 +256,17 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
 
             cpg_state, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, c.cpg, obs)
             nd = mjx.step(mx, d.replace(ctrl=ctrl.astype(dtype)))
+            # Unstable physics is contained: a step that leaves the state non-finite
+            # or past sane bounds is discarded, and the episode stops there.
+            blew_up = ~_sane(nd)
+            nd = jax.tree.map(lambda new, old: jnp.where(blew_up, old, new), nd, d)
             new = _Carry(
                 data=nd,
                 cpg=cpg_state,
                 fitness=c.fitness + r,
                 alive=alive,
                 reached=reached,
-                unstable=c.unstable | ~finite,
+                unstable=c.unstable | blew_up,
                 last_distance=jnp.where(active, dist, c.last_distance),
                 min_distance=jnp.where(active, jnp.minimum(c.min_distance, dist), c.min_distance),
                 crossed=crossed,
