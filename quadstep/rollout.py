@@ -123,7 +123,9 @@ class Trajectory(NamedTuple):
     qpos_joints (T, 12) joint angles (rad, actuator order); ctrl (T, 12)
     targets (rad); cpg_y (T, 8, 2) CPG outputs; feed, b (T, 8); reward (T,);
     active (T,) the episode is still running; foot_pos (T, 4, 3);
-    contact_floor, contact_step (T, 4) feet touching the floor / the step.
+    contact_floor, contact_step (T, 4) feet touching the floor / the step;
+    qpos (T, nq) the full MuJoCo state's positions (free joint then joints: what
+    ``quadstep.video`` renders).
     """
 
     pos: jax.Array
@@ -139,6 +141,7 @@ class Trajectory(NamedTuple):
     foot_pos: jax.Array
     contact_floor: jax.Array
     contact_step: jax.Array
+    qpos: jax.Array
 
 
 class _Carry(NamedTuple):
@@ -290,6 +293,7 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
                 foot_pos=foot_xyz,
                 contact_floor=(touching @ on_floor) > 0,
                 contact_step=(touching @ on_step) > 0,
+                qpos=d.qpos,
             )
             return new, rec
 
