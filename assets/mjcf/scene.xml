@@ -19,15 +19,19 @@
   </option>
 
   <visual>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.6 0.6 0.6" specular="0.1 0.1 0.1"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4" specular="0.1 0.1 0.1"/>
+    <rgba haze="0.78 0.84 0.9 1"/>
     <global offwidth="1280" offheight="720"/>
     <quality shadowsize="4096"/>
   </visual>
 
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.84 0.86" rgb2="0.72 0.74 0.77"
+    <!-- looks only (videos): a sky, a floor that does not glare, a step that stands out -->
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.88" rgb2="0.95 0.97 1"
+             width="512" height="3072"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.72 0.74 0.77" rgb2="0.6 0.63 0.67"
              width="512" height="512"/>
-    <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="grid" texture="grid" texrepeat="8 8" reflectance="0"/>
     <material name="step" rgba="0.55 0.5 0.45 1"/>
   </asset>
 
