@@ -22,6 +22,7 @@ from quadstep.evolve import GAConfig
 from quadstep.fitness import FitnessConfig
 from quadstep.rollout import RolloutConfig
 from quadstep.success import SuccessConfig
+from quadstep.video import VideoConfig
 from quadstep.world import WorldConfig
 
 
@@ -38,6 +39,7 @@ class Config:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     ga: GAConfig = field(default_factory=GAConfig)
     success: SuccessConfig = field(default_factory=SuccessConfig)
+    video: VideoConfig = field(default_factory=VideoConfig)
 
 
 def default_config() -> Config:
@@ -157,6 +159,7 @@ def validate(cfg: Config) -> None:
         cfg.cpg.check(b_min=1.0)
         cfg.fitness.check()
         cfg.rollout.check()
+        cfg.video.check()
     except ValueError as e:
         raise ConfigError(str(e)) from None
     ga = cfg.ga
