@@ -187,12 +187,19 @@ class EvolveState(NamedTuple):
 
 
 class GenMetrics(NamedTuple):
-    """Per-generation figures (scalars), fitness is E (higher is better)."""
+    """Per-generation figures (scalars), fitness is E (higher is better).
+
+    best, mean, std, worst, q25, median, q75: of the population's fitness.
+    """
 
     generation: jax.Array
     best: jax.Array
     mean: jax.Array
     std: jax.Array
+    worst: jax.Array
+    q25: jax.Array
+    median: jax.Array
+    q75: jax.Array
     best_ever: jax.Array
     best_final_distance: jax.Array
     best_reached: jax.Array
@@ -283,6 +290,10 @@ class Evolver:
             best=fit[i],
             mean=fit.mean(),
             std=fit.std(),
+            worst=fit.min(),
+            q25=jnp.percentile(fit, 25.0),
+            median=jnp.median(fit),
+            q75=jnp.percentile(fit, 75.0),
             best_ever=es.best_fitness,
             best_final_distance=summary.final_distance[i].mean(),
             best_reached=summary.reached[i].mean(),

@@ -7,6 +7,8 @@ The run directory holds:
   best.npz      the best genome (``np.load(path, allow_pickle=False)``)
   summary.json  the best genome re-evaluated (``quadstep.report``)
   fitness.png, path.png, joint2.png   the plots (paper Figs. 2 and 3)
+  checkpoints/  ckpt-GGGGGG.npz, the newest few (``quadstep.checkpoint``): a run
+                killed at any moment continues with ``--resume`` bit for bit
 
 jax is imported inside functions: on CPU, XLA's device count must be set
 (``devices.configure_host_devices``) before the first import of jax, and the
@@ -15,17 +17,20 @@ CLI imports this module first.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import platform
 import shutil
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from quadstep import __version__, devices
+from quadstep import __version__, checkpoint, devices
 
 RUN_FILES = (
     "config.json",
@@ -42,6 +47,10 @@ METRIC_FIELDS = (
     "best",
     "mean",
     "std",
+    "worst",
+    "q25",
+    "median",
+    "q75",
     "best_ever",
     "best_final_distance",
     "best_reached",
@@ -74,16 +83,88 @@ def prepare_run_dir(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
     existing = [f for f in RUN_FILES if (out / f).exists()]
+    if checkpoint.listing(out):
+        existing.append(checkpoint.CKPT_DIR + "/")
     if existing and not overwrite:
         raise UsageError(
-            f"{out} already holds a run ({', '.join(existing[:3])}...); "
-            "choose another --out, or pass --overwrite to replace it"
+            f"{out} already holds a run ({', '.join(existing[:3])}...); choose another --out, "
+            f"continue it with --resume {out}, or pass --overwrite to replace it"
         )
     out.mkdir(parents=True, exist_ok=True)
     for f in existing:
-        (out / f).unlink()
-    if overwrite and (out / "checkpoints").is_dir():
-        shutil.rmtree(out / "checkpoints")
+        if (out / f).is_file():
+            (out / f).unlink()
+    if overwrite and (out / checkpoint.CKPT_DIR).is_dir():
+        shutil.rmtree(out / checkpoint.CKPT_DIR)
+    checkpoint.remove_temporaries(out)
+
+
+@dataclass
+class SavedRun:
+    """The run in a directory, as --resume reads it: its config, seed and run.json."""
+
+    cfg: object
+    seed: int
+    meta: dict
+
+
+def load_run(run_dir: str | Path) -> SavedRun:
+    """Config and seed of the run in run_dir (config.json, run.json); UsageError if it holds none."""
+    from quadstep import config as config_mod
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise UsageError(f"--resume {d}: no such directory; start a run there with --out {d}")
+    if not (d / "config.json").is_file() or not (d / "run.json").is_file():
+        raise UsageError(
+            f"--resume {d}: it holds no run to resume (no config.json or run.json: it stopped "
+            f"before it started); start it again with --out {d} --overwrite"
+        )
+    cfg = config_mod.load(d / "config.json")
+    try:
+        meta = json.loads((d / "run.json").read_text())
+        seed = int(meta["seed"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise UsageError(f"--resume {d}: run.json is unreadable ({e}); start over with --overwrite") from None
+    return SavedRun(cfg, seed, meta)
+
+
+class Interrupted(Exception):
+    """A signal (SIGINT, SIGTERM) stopped the run between blocks; a checkpoint was written."""
+
+    def __init__(self, out: Path, generation: int, total: int, signum: int):
+        self.out, self.generation, self.total, self.signum = out, generation, total, signum
+        super().__init__(
+            f"interrupted at generation {generation}/{total}, checkpoint written; "
+            f"resume with: python -m quadstep.train --resume {out}"
+        )
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def _deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
+    """Within the block, SIGINT/SIGTERM are noted (in the yielded list), not raised: the
+    generations in flight finish and the loop checkpoints and stops.  A second one
+    raises KeyboardInterrupt at once.  Only the main thread can install handlers."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+
+    def note(signum, frame):
+        if caught:
+            raise KeyboardInterrupt
+        caught.append(signum)
+
+    old = {s: signal.signal(s, note) for s in signums}
+    try:
+        yield caught
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def enable_compilation_cache(path: str | None) -> None:
@@ -116,18 +197,73 @@ def _fmt_time(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def _strong(tree):
+    """The pytree with every leaf a strongly typed array (weak types dropped).
+
+    A fresh state (some leaves built from Python scalars are weakly typed) and a
+    state read back from a checkpoint then have the same avals, so one compiled
+    block serves both and a resumed run computes exactly what an uninterrupted one does.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+
+
+def _write_metrics(path: Path, rows: list[dict]) -> None:
+    import io
+
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    checkpoint.atomic_write_text(path, buf.getvalue())
+
+
+def _write_json(path: Path, obj) -> None:
+    checkpoint.atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def _check_resumable(out: Path, cfg_dict: dict, seed: int) -> dict:
+    """run.json of the run in out, after checking that it is this config and seed."""
+    from quadstep import config as config_mod
+
+    saved = load_run(out)
+    diff = checkpoint.config_diff(config_mod.to_dict(saved.cfg), cfg_dict)
+    if diff:
+        raise UsageError(
+            f"--resume {out}: these settings differ from the run's config.json (run != given): "
+            f"{'; '.join(diff[:5])}; drop them to resume, or start a new run with --out"
+        )
+    if saved.seed != seed:
+        raise UsageError(f"--resume {out}: the run has seed {saved.seed}, not {seed}; drop --seed")
+    return saved.meta
+
+
 def run(
     cfg,
     seed: int,
     out: str | Path,
     *,
     overwrite: bool = False,
+    resume: bool = False,
+    checkpoint_every: int | None = None,
+    keep_checkpoints: int = checkpoint.KEEP,
     plots: bool = True,
     n_devices: int | None = None,
     log: Callable[[str], None] = print,
     argv: list[str] | None = None,
 ) -> RunResult:
-    """Evolve with cfg and seed; write the run directory ``out``; return its summary."""
+    """Evolve with cfg and seed; write the run directory ``out``; return its summary.
+
+    checkpoint_every: generations between checkpoints (default: every block of
+    ``ga.generations_per_call``); one is always written at the end and on SIGINT
+    or SIGTERM, after which ``Interrupted`` is raised.  resume: continue the run
+    in ``out`` (same cfg and seed) from its newest good checkpoint, or from the
+    start if it has none; the result is bit for bit that of an uninterrupted run.
+    Bad input raises ConfigError, WorldError, UsageError or CheckpointError
+    before anything in ``out`` is written.
+    """
     import jax
     import numpy as np
 
@@ -137,11 +273,13 @@ def run(
     from quadstep._mjx import mjx
 
     config_mod.validate(cfg)
+    if checkpoint_every is not None and checkpoint_every < 1:
+        raise UsageError(f"--checkpoint-every {checkpoint_every}: must be >= 1 (generations)")
+    if keep_checkpoints < 1:
+        raise UsageError(f"keep_checkpoints={keep_checkpoints}: must be >= 1")
+    every = checkpoint_every or cfg.ga.generations_per_call
     world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
-    evolve.make_strategy(cfg.ga, cfg.ann.n_genes)
     out = Path(out)
-    prepare_run_dir(out, overwrite)
-    config_mod.save(cfg, out / "config.json")
 
     batch, replicated = devices.batch_shardings(n_devices)
     n_dev = 1 if batch is None else batch.mesh.size
@@ -151,64 +289,110 @@ def run(
             f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
             f"make it a multiple of {n_dev} (or pass --devices 1)"
         )
-    meta = {
-        "seed": seed,
-        "argv": argv if argv is not None else sys.argv,
-        "versions": versions(),
-        "devices": [str(d) for d in jax.local_devices()[:n_dev]],
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "episode_steps": rollout.n_steps(cfg),
-    }
+    vers = versions()
+    cfg_dict = config_mod.to_dict(cfg)
+    evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated)
+    fresh = _strong(evolver.init())
+
+    now = lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z")  # noqa: E731
+    argv = argv if argv is not None else sys.argv
+    ck = None
+    if resume:
+        meta = _check_resumable(out, cfg_dict, seed)
+        ck = checkpoint.latest(out, fresh, cfg_dict, seed, vers, warn=log)
+        if meta.get("finished") and ck is not None and ck.generation >= cfg.ga.generations:
+            log(f"{out} holds a finished run (generation {ck.generation}); nothing to resume")
+            return RunResult(out, json.loads((out / "summary.json").read_text()))
+        checkpoint.remove_temporaries(out)
+        at = ck.generation if ck else 0
+        meta.setdefault("resumes", []).append({"generation": at, "argv": argv, "time": now()})
+        meta.pop("finished", None)
+    else:
+        prepare_run_dir(out, overwrite)
+        meta = {
+            "seed": seed,
+            "argv": argv,
+            "versions": vers,
+            "devices": [str(d) for d in jax.local_devices()[:n_dev]],
+            "started": now(),
+            "episode_steps": rollout.n_steps(cfg),
+        }
+        # run.json (with the seed) before config.json: a directory with a config.json can be resumed
+        _write_json(out / "run.json", meta)
+        checkpoint.atomic_write_text(out / "config.json", json.dumps(cfg_dict, indent=2) + "\n")
+
     put = (lambda x: jax.device_put(x, replicated)) if replicated is not None else (lambda x: x)
     mx = put(mjx.put_model(world.model))
-    evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated)
-    state = put(evolver.init())
+    state = put(_strong(ck.state) if ck else fresh)
+    metrics: list[dict] = list(ck.metrics) if ck else []
+    _write_metrics(out / "metrics.csv", metrics)
+    _write_json(out / "run.json", meta)
     total = np.int32(cfg.ga.generations)
-
-    t0 = time.perf_counter()
-    block = evolver.block.lower(mx, state, total).compile()
-    meta["compile_s"] = round(time.perf_counter() - t0, 2)
-    log(
-        f"quadstep {__version__}: seed {seed}, population {cfg.ga.population} x {cfg.rollout.n_starts} "
-        f"starts, {cfg.ga.generations} generations of {rollout.n_steps(cfg)} steps on {n_dev} "
-        f"device(s); compiled in {meta['compile_s']:.1f} s -> {out}"
-    )
+    start_gen = int(state.generation)
 
     steps_per_gen = episodes * rollout.n_steps(cfg)
-    metrics: list[dict] = []
     gen_walls: list[float] = []
-    with open(out / "metrics.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=METRIC_FIELDS)
-        writer.writeheader()
-        t_run = time.perf_counter()
-        while int(state.generation) < cfg.ga.generations:
-            t = time.perf_counter()
-            state, m = block(mx, state, total)
-            m = jax.device_get(m)
-            wall = time.perf_counter() - t
-            n = min(cfg.ga.generations_per_call, cfg.ga.generations - int(m.generation[0]))
-            per_gen = wall / n
-            gen_walls.append(per_gen)
-            for j in range(n):
-                row = {f: np.asarray(getattr(m, f)[j]).item() for f in m._fields}
-                row.update(wall_s=round(per_gen, 4), env_steps_per_s=round(steps_per_gen / per_gen))
-                writer.writerow(row)
-                metrics.append(row)
-            fh.flush()
-            last = metrics[-1]
-            left = (cfg.ga.generations - last["generation"] - 1) * float(np.median(gen_walls))
-            log(
-                f"gen {last['generation'] + 1:4d}/{cfg.ga.generations}  best {last['best']:8.1f}  "
-                f"mean {last['mean']:7.1f}  best-ever {last['best_ever']:8.1f}  "
-                f"dist {last['best_final_distance']:.2f} m  "
-                f"{steps_per_gen / per_gen / 1000:6.1f}k steps/s  left {_fmt_time(left)}"
-            )
-        run_s = time.perf_counter() - t_run
+    t_run = time.perf_counter()
+    if start_gen >= cfg.ga.generations:
+        log(f"resumed at generation {start_gen}: every generation is done; finishing the run")
+    else:
+        t0 = time.perf_counter()
+        block = evolver.block.lower(mx, state, total).compile()
+        meta["compile_s"] = round(time.perf_counter() - t0, 2)
+        resumed = (
+            f"resumed at generation {start_gen} ({ck.path.name if ck else 'no checkpoint yet'}); "
+            if resume
+            else ""
+        )
+        log(
+            f"quadstep {__version__}: seed {seed}, population {cfg.ga.population} x {cfg.rollout.n_starts} "
+            f"starts, {cfg.ga.generations} generations of {rollout.n_steps(cfg)} steps on {n_dev} "
+            f"device(s); {resumed}compiled in {meta['compile_s']:.1f} s -> {out}"
+        )
+        last_ckpt = start_gen
+        with _deferred_signals() as caught, open(out / "metrics.csv", "a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=METRIC_FIELDS)
+            t_run = time.perf_counter()
+            while int(state.generation) < cfg.ga.generations:
+                t = time.perf_counter()
+                state, m = block(mx, state, total)
+                m = jax.device_get(m)
+                wall = time.perf_counter() - t
+                n = min(cfg.ga.generations_per_call, cfg.ga.generations - int(m.generation[0]))
+                per_gen = wall / n
+                gen_walls.append(per_gen)
+                for j in range(n):
+                    row = {f: np.asarray(getattr(m, f)[j]).item() for f in m._fields}
+                    row.update(wall_s=round(per_gen, 4), env_steps_per_s=round(steps_per_gen / per_gen))
+                    writer.writerow(row)
+                    metrics.append(row)
+                fh.flush()
+                gen = int(state.generation)
+                if caught or gen >= cfg.ga.generations or gen - last_ckpt >= every:
+                    checkpoint.save(
+                        out, state, metrics, METRIC_FIELDS, cfg_dict, seed, vers, keep=keep_checkpoints
+                    )
+                    last_ckpt = gen
+                last = metrics[-1]
+                left = (cfg.ga.generations - last["generation"] - 1) * float(np.median(gen_walls))
+                log(
+                    f"gen {last['generation'] + 1:4d}/{cfg.ga.generations}  best {last['best']:8.1f}  "
+                    f"mean {last['mean']:7.1f}  best-ever {last['best_ever']:8.1f}  "
+                    f"dist {last['best_final_distance']:.2f} m  "
+                    f"{steps_per_gen / per_gen / 1000:6.1f}k steps/s  left {_fmt_time(left)}"
+                )
+                if caught:
+                    raise Interrupted(out, gen, cfg.ga.generations, caught[0])
+    run_s = time.perf_counter() - t_run
+    meta.setdefault("compile_s", 0.0)
 
     best = np.asarray(state.best_genome)
     best_fit = float(state.best_fitness)
     best_gen = int(state.best_generation)
-    np.savez(out / "best.npz", genome=best, fitness=best_fit, generation=best_gen, seed=seed)
+    checkpoint.atomic_write(
+        out / "best.npz",
+        lambda fh: np.savez(fh, genome=best, fitness=best_fit, generation=best_gen, seed=seed),
+    )
     meta.update(
         run_s=round(run_s, 2),
         generations=cfg.ga.generations,
@@ -218,9 +402,9 @@ def run(
 
     summary = final_evaluation(world, cfg, seed, best, best_fit, best_gen, out, plots, metrics)
     summary["run"] = {k: meta[k] for k in ("compile_s", "run_s", "median_env_steps_per_s")}
-    meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_json(out / "summary.json", summary)
+    meta["finished"] = now()
+    _write_json(out / "run.json", meta)  # last: a run.json with "finished" marks a complete run
     h = summary["heldout"]
     log(
         f"done in {_fmt_time(run_s)}: best E {best_fit:.1f} (generation {best_gen}; re-run alone "
