@@ -2,8 +2,12 @@
 
 The command line around ``quadstep.runner.run``; see that module for what a run
 directory holds.  Bad input (a config key or value, an MJCF that does not
-parse, an output directory that holds a run) is reported in one line on stderr
-with exit code 2, before anything is written.
+parse, an output directory that holds a run, a checkpoint that is corrupt or of
+another config or version) is reported in one line on stderr with exit code 2,
+before anything is written.  Checkpoints are written every ``--checkpoint-every``
+generations; ``--resume RUN_DIR`` continues a killed run bit for bit; Ctrl-C
+(SIGINT) or SIGTERM finishes the block in flight, checkpoints, prints how to
+resume and exits 130 (143).
 """
 
 from __future__ import annotations
@@ -15,7 +19,15 @@ import time
 from pathlib import Path
 
 from quadstep import devices
-from quadstep.runner import UsageError, default_cache_dir, enable_compilation_cache, run
+from quadstep.checkpoint import CheckpointError
+from quadstep.runner import (
+    Interrupted,
+    UsageError,
+    default_cache_dir,
+    enable_compilation_cache,
+    load_run,
+    run,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--population", type=int, default=None, help="genomes per generation (ga.population; default 128)"
     )
     p.add_argument("--generations", type=int, default=None, help="generations (ga.generations; default 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw in the run")
+    p.add_argument("--seed", type=int, default=None, help="seed of every random draw in the run (default 0)")
     p.add_argument(
         "--strategy", default=None, help="ga.strategy: elitist_ga (default), simple_ga, gesmr_ga, cma_es, ..."
     )
@@ -46,6 +58,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     p.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        default=None,
+        help="continue the run in RUN_DIR from its newest checkpoint (its own config and seed)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        metavar="K",
+        help="write a checkpoint every K generations (default: every block, ga.generations_per_call)",
+    )
+    p.add_argument(
         "--devices", type=int, default=0, help="devices to shard over (0: all; on CPU one per core)"
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -60,10 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def resolve_config(args):
+def resolve_config(args, base=None):
+    """The config of args: --config (or ``base``, or the defaults), then the flags, then --set."""
     from quadstep import config as config_mod
 
-    cfg = config_mod.load(args.config) if args.config else config_mod.default_config()
+    if args.config:
+        cfg = config_mod.load(args.config)
+    else:
+        cfg = base if base is not None else config_mod.default_config()
     flags = {
         "ga.population": args.population,
         "ga.generations": args.generations,
@@ -86,22 +115,48 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in fields.items():
                 print(f"{sec}.{k} = {json.dumps(v)}")
         return 0
+    out = None
     try:
-        cfg = resolve_config(args)
-        out = Path(args.out or f"runs/seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if args.resume:
+            if args.overwrite:
+                raise UsageError("--resume and --overwrite contradict each other; pass one of them")
+            if args.out and Path(args.out).resolve() != Path(args.resume).resolve():
+                raise UsageError("--resume RUN_DIR continues RUN_DIR; drop --out")
+            saved = load_run(args.resume)
+            # flags given with --resume must agree with the run's config (run() says what differs)
+            cfg = resolve_config(args, base=saved.cfg)
+            seed = saved.seed if args.seed is None else args.seed
+            out = Path(args.resume)
+        else:
+            cfg = resolve_config(args)
+            seed = 0 if args.seed is None else args.seed
+            out = Path(args.out or f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
         enable_compilation_cache(default_cache_dir() if args.cache_dir is None else args.cache_dir)
         run(
             cfg,
-            args.seed,
+            seed,
             out,
             overwrite=args.overwrite,
+            resume=bool(args.resume),
+            checkpoint_every=args.checkpoint_every,
             plots=not args.no_plots,
             n_devices=args.devices or None,
             argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
         )
-    except (config_mod.ConfigError, UsageError, WorldError) as e:
+    except (config_mod.ConfigError, UsageError, WorldError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except Interrupted as e:
+        print(str(e), file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        hint = (
+            f"; resume with: python -m quadstep.train --resume {out}"
+            if out and (out / "config.json").is_file()
+            else ""
+        )
+        print(f"interrupted{hint}", file=sys.stderr)
+        return 130
     return 0
 
 

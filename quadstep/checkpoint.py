@@ -1,0 +1,385 @@
+"""Checkpoints of a run: atomic, pickle-free, checked before they are trusted.
+
+A checkpoint is one ``.npz`` file in ``RUN_DIR/checkpoints/``, named by the
+generation it resumes at (``ckpt-000040.npz``: generations 0-39 are done):
+
+  state.<path>    every leaf of the EvolveState (the evosax strategy state, the
+                  generation counter, the best genome, its fitness and
+                  generation), keyed by its pytree path (``jax.tree_util.keystr``)
+  metrics.<field> the metrics rows so far, one array per column (int64/float64,
+                  so the float32 values round-trip exactly)
+  meta            a JSON string: format, package versions, the resolved config and
+                  its hash, the seed, the generation, the run's train key
+
+Every PRNG key of a run is derived from (seed, generation) (``evolve.run_keys``,
+``evolve.generation_keys``), so the seed and the generation counter are the
+whole random state; the train key is stored to check that this still holds.
+
+Files are written atomically (a temporary file in the same directory, flushed
+and fsynced, then renamed over the target, then the directory fsynced): a kill
+at any instant leaves the previous checkpoint or the new one, never a torn one.
+``np.load(..., allow_pickle=False)`` reads them; nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import re
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+FORMAT = 1
+CKPT_DIR = "checkpoints"
+KEEP = 3
+"""Checkpoints kept (the newest ones); older ones are removed after a new one is durable."""
+_NAME = re.compile(r"^ckpt-(\d{6,})\.npz$")
+VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax")
+"""Package versions that must match for a resumed run to continue bit for bit."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used (corrupt, truncated, another config or version)."""
+
+
+# ----------------------------------------------------------------------------- atomic files
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
+    """Write ``path`` via ``write(fh)`` into a temporary file, fsync it, rename it over path.
+
+    A reader (or a kill at any instant) sees the old file or the new one, never a
+    part.  The temporary file (``.NAME.tmp-PID``) is removed if ``write`` raises.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    return atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode())
+
+
+# ----------------------------------------------------------------------------- config identity
+
+
+def config_hash(cfg_dict: dict) -> str:
+    """sha256 of the config's canonical JSON (sorted keys): same config, same hash."""
+    text = json.dumps(cfg_dict, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_diff(a: dict, b: dict) -> list[str]:
+    """'key: A != B' for every dotted key whose value differs (or is missing) between a and b."""
+    fa, fb = _flat(a), _flat(b)
+    missing = object()
+    diffs = []
+    for k in sorted(fa.keys() | fb.keys()):
+        va, vb = fa.get(k, missing), fb.get(k, missing)
+        if va != vb:
+            show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
+            diffs.append(f"{k}: {show(va)} != {show(vb)}")
+    return diffs
+
+
+# ----------------------------------------------------------------------------- state <-> arrays
+
+
+def _key_str(path) -> str:
+    import jax
+
+    return jax.tree_util.keystr(path).lstrip(".")
+
+
+def flatten_state(state) -> dict[str, np.ndarray]:
+    """{'state.<path>': array} for every leaf of a pytree (fetched to the host)."""
+    import jax
+
+    leaves, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(state))
+    return {f"state.{_key_str(p)}": np.asarray(x) for p, x in leaves}
+
+
+def restore_state(arrays: dict[str, np.ndarray], template, where: str = "checkpoint"):
+    """The pytree ``template`` with its leaves replaced by ``arrays`` (from flatten_state).
+
+    Every leaf must be present with the template's shape and dtype; the leaves
+    come back as numpy arrays.  Raises CheckpointError naming the first mismatch.
+    """
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    out = []
+    for p, t in leaves:
+        name = f"state.{_key_str(p)}"
+        if name not in arrays:
+            raise CheckpointError(
+                f"{where} has no {name}: it was written for another strategy or state layout"
+            )
+        v, t = arrays[name], np.asarray(jax.device_get(t))
+        if v.shape != t.shape or v.dtype != t.dtype:
+            raise CheckpointError(
+                f"{where}: {name} is {v.dtype}{list(v.shape)}, this run needs {t.dtype}{list(t.shape)}"
+            )
+        out.append(v)
+    known = {f"state.{_key_str(p)}" for p, _ in leaves}
+    extra = sorted(k for k in arrays if k.startswith("state.") and k not in known)
+    if extra:
+        raise CheckpointError(f"{where} holds state this run does not have: {', '.join(extra[:3])}")
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _metric_arrays(metrics: list[dict], fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    out = {}
+    for f in fields:
+        col = [row[f] for row in metrics]
+        kind = np.int64 if col and all(isinstance(v, int) for v in col) else np.float64
+        out[f"metrics.{f}"] = np.asarray(col, kind)
+    return out
+
+
+def _metric_rows(z: dict[str, np.ndarray], fields: list[str], n: int, where: str) -> list[dict]:
+    cols = {}
+    for f in fields:
+        a = z.get(f"metrics.{f}")
+        if a is None or a.shape != (n,):
+            raise CheckpointError(f"{where}: metrics column {f!r} is missing or not {n} rows long")
+        cols[f] = a.tolist()
+    return [{f: cols[f][i] for f in fields} for i in range(n)]
+
+
+# ----------------------------------------------------------------------------- save / load
+
+
+def path_for(run_dir: str | Path, generation: int) -> Path:
+    return Path(run_dir) / CKPT_DIR / f"ckpt-{generation:06d}.npz"
+
+
+def listing(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """(generation, path) of every checkpoint in run_dir, newest first (temporary files skipped)."""
+    d = Path(run_dir) / CKPT_DIR
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found, reverse=True)
+
+
+def train_key_data(seed: int) -> list[int]:
+    import jax
+
+    from quadstep import evolve
+
+    return np.asarray(jax.random.key_data(evolve.run_keys(seed).train)).tolist()
+
+
+def save(
+    run_dir: str | Path,
+    state,
+    metrics: list[dict],
+    fields: tuple[str, ...],
+    cfg_dict: dict,
+    seed: int,
+    versions: dict[str, str],
+    keep: int = KEEP,
+) -> Path:
+    """Write the checkpoint of ``state`` (an EvolveState) atomically; keep the newest ``keep``.
+
+    metrics: the rows so far (one dict per finished generation, keys ``fields``).
+    Returns the checkpoint's path.
+    """
+    arrays = flatten_state(state)
+    generation = int(arrays["state.generation"])
+    if len(metrics) != generation:
+        raise ValueError(f"{len(metrics)} metrics rows for {generation} finished generations")
+    arrays.update(_metric_arrays(metrics, fields))
+    meta = {
+        "format": FORMAT,
+        "generation": generation,
+        "seed": int(seed),
+        "train_key": train_key_data(seed),
+        "versions": versions,
+        "config_hash": config_hash(cfg_dict),
+        "config": cfg_dict,
+        "metric_fields": list(fields),
+    }
+    arrays["meta"] = np.array(json.dumps(meta))
+    path = path_for(run_dir, generation)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    for _, old in listing(run_dir)[keep:]:
+        with contextlib.suppress(OSError):
+            old.unlink()
+    return path
+
+
+@dataclass
+class Checkpoint:
+    """A checkpoint read back and checked.
+
+    state: the EvolveState (numpy leaves, in the template's structure).
+    metrics: the rows of generations 0 .. generation-1.  generation: the next
+    generation to run.  seed, meta: as saved.  path: where it was read from.
+    """
+
+    state: Any
+    metrics: list[dict]
+    generation: int
+    seed: int
+    meta: dict
+    path: Path
+
+
+def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, meta) of a checkpoint file; CheckpointError if it is corrupt or truncated.
+
+    Every member is read in full, so the zip's CRC-32 of each one is checked.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+        if not isinstance(meta, dict):
+            raise ValueError("meta is not a JSON object")
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e}); "
+            "delete it to resume from an older checkpoint, or start over with --overwrite"
+        ) from None
+    return arrays, meta
+
+
+def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
+    """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}; this reads {FORMAT}")
+    saved_v = meta.get("versions", {})
+    vdiff = [
+        f"{k} {saved_v.get(k, '?')} (checkpoint) != {versions.get(k, '?')} (now)"
+        for k in VERSION_KEYS
+        if saved_v.get(k) != versions.get(k)
+    ]
+    if vdiff:
+        raise CheckpointError(
+            f"checkpoint {path} was written by other package versions: {'; '.join(vdiff)}; "
+            "resume it with those (uv sync --frozen at that commit) or start a new run"
+        )
+    if meta.get("config_hash") != config_hash(cfg_dict):
+        diff = config_diff(meta.get("config", {}), cfg_dict)
+        shown = "; ".join(diff[:5]) + (f"; ... ({len(diff)} keys)" if len(diff) > 5 else "")
+        raise CheckpointError(
+            f"checkpoint {path} is from another config (checkpoint != this run): "
+            f"{shown or 'hash differs'}; resume with the run's own config.json or start a new run"
+        )
+    if meta.get("seed") != seed:
+        raise CheckpointError(f"checkpoint {path} is of seed {meta.get('seed')}, not {seed}")
+    if meta.get("train_key") != train_key_data(seed):
+        raise CheckpointError(
+            f"checkpoint {path}: seed {seed} no longer gives the key it was written with "
+            "(another jax PRNG implementation?); start a new run"
+        )
+
+
+def load(path: str | Path, template, cfg_dict: dict, seed: int, versions: dict[str, str]) -> Checkpoint:
+    """Read and check one checkpoint against this run's template state, config, seed, versions."""
+    path = Path(path)
+    arrays, meta = read(path)
+    return _checked(arrays, meta, path, template, cfg_dict, seed, versions)
+
+
+def _checked(arrays, meta, path: Path, template, cfg_dict, seed, versions) -> Checkpoint:
+    check_meta(meta, path, cfg_dict, seed, versions)
+    state = restore_state(arrays, template, where=f"checkpoint {path}")
+    generation = int(arrays["state.generation"])
+    if meta.get("generation") != generation:
+        raise CheckpointError(f"checkpoint {path} is inconsistent: meta and state disagree on the generation")
+    metrics = _metric_rows(arrays, list(meta.get("metric_fields", [])), generation, f"checkpoint {path}")
+    return Checkpoint(state, metrics, generation, seed, meta, path)
+
+
+def latest(
+    run_dir: str | Path,
+    template,
+    cfg_dict: dict,
+    seed: int,
+    versions: dict[str, str],
+    warn: Callable[[str], None] = print,
+) -> Checkpoint | None:
+    """The newest good checkpoint of run_dir, or None if it has none.
+
+    A corrupt or truncated file is skipped (with a warning) in favour of an older
+    one; if every file is bad, CheckpointError.  A checkpoint of another config,
+    seed or package version is an error, not skipped: the run directory itself
+    does not match.
+    """
+    bad = []
+    for _, p in listing(run_dir):
+        try:
+            arrays, meta = read(p)
+        except CheckpointError as e:
+            bad.append(str(e))
+            warn(f"warning: skipping {e}")
+            continue
+        return _checked(arrays, meta, p, template, cfg_dict, seed, versions)
+    if bad:
+        raise CheckpointError(
+            bad[0] if len(bad) == 1 else f"no usable checkpoint: {bad[0]} (and {len(bad) - 1} more)"
+        )
+    return None
+
+
+def remove_temporaries(run_dir: str | Path) -> list[Path]:
+    """Delete the temporary files that a killed writer left in run_dir and its checkpoints."""
+    removed = []
+    for d in (Path(run_dir), Path(run_dir) / CKPT_DIR):
+        for p in d.glob(".*.tmp-*") if d.is_dir() else []:
+            with contextlib.suppress(OSError):
+                p.unlink()
+                removed.append(p)
+    return removed
