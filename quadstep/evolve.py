@@ -255,13 +255,16 @@ class Evolver:
             sstate = self.strategy.init(k_state, genomes, inf, self.params)
         else:
             sstate = self.strategy.init(k_state, ann.prior_mean(cfg.ann), self.params)
-        return EvolveState(
+        es = EvolveState(
             strategy=sstate,
             generation=jnp.array(0, jnp.int32),
             best_genome=genomes[0],
             best_fitness=jnp.array(-jnp.inf, jnp.float32),
             best_generation=jnp.array(-1, jnp.int32),
         )
+        # strongly typed leaves (evosax builds some from Python scalars): a state read
+        # back from a checkpoint then has the same avals and runs the same compiled block
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), es)
 
     def starts(self, generation) -> rollout.Start:
         _, k_starts, _ = generation_keys(self.keys, generation)
@@ -275,6 +278,9 @@ class Evolver:
             asked = jnp.where(es.generation == 0, es.strategy.population, asked)
         summary = self.evaluate(mx, asked, self.starts(es.generation))
         fit = rollout.aggregate(self.cfg, summary.fitness)
+        # NaN never reaches the strategy or the best genome: a non-finite fitness, or a
+        # genome the strategy made non-finite, scores 0 (the worst E); identity otherwise
+        fit = jnp.where(jnp.isfinite(fit) & jnp.isfinite(asked).all(axis=1), fit, 0.0)
         sstate, _ = self.strategy.tell(k_tell, asked, -fit, sstate, self.params)
         i = jnp.argmax(fit)
         better = fit[i] > es.best_fitness
