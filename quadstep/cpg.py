@@ -55,6 +55,10 @@ class CPGConfig:
         own lag (about 45 deg) brings to the quarter-cycle lead wanted.
       substeps: Euler steps per control step.
       amp_j1_deg, amp_j23_deg: the gains of eqs (4) and (5), degrees.
+      swing_feed, lift_feed: how Feed_i enters CPG i's two neurons, for the
+        swing (0-3) and the lift (4-7) CPGs: "same" (+Feed into both: scales the
+        amplitude) or "opposite" (+Feed into neuron 1, -Feed into neuron 2:
+        shifts how much of the cycle y1 - y2 spends positive).
     """
 
     tau: float = 0.1
@@ -68,6 +72,8 @@ class CPGConfig:
     substeps: int = 2
     amp_j1_deg: float = 50.0
     amp_j23_deg: float = 60.0
+    swing_feed: str = "same"
+    lift_feed: str = "same"
 
     def check(self, b_min: float = 1.0) -> None:
         """Raise ValueError unless Matsuoka's oscillation condition holds for b >= b_min."""
@@ -79,6 +85,9 @@ class CPGConfig:
                 f"1 + tau/tau' = {lo:g} < a < 1 + b_min = {hi:g}; "
                 f"choose a in ({lo:g}, {hi:g}) or change tau/tau_prime."
             )
+        for name in ("swing_feed", "lift_feed"):
+            if getattr(self, name) not in ("same", "opposite"):
+                raise ValueError(f"cpg.{name}={getattr(self, name)!r}: choose 'same' or 'opposite'")
         if self.tau <= 0 or self.tau_prime <= 0 or self.substeps < 1:
             raise ValueError("cpg.tau and cpg.tau_prime must be > 0 and cpg.substeps >= 1.")
 
@@ -119,6 +128,13 @@ def coupling_matrix(cfg: CPGConfig) -> np.ndarray:
     return w
 
 
+def feed_signs(cfg: CPGConfig) -> np.ndarray:
+    """Sign of Feed_i in neuron 2 of each CPG (8,): +1 "same", -1 "opposite"."""
+    swing = 1.0 if cfg.swing_feed == "same" else -1.0
+    lift = 1.0 if cfg.lift_feed == "same" else -1.0
+    return np.array([swing] * 4 + [lift] * 4)
+
+
 def init(key: jax.Array, scale: float = 0.5) -> CPGState:
     """A random start: x uniform in [0, scale), v = 0.  Returns (8, 2) arrays."""
     x = jax.random.uniform(key, (N_CPG, 2), minval=0.0, maxval=scale)
@@ -142,7 +158,8 @@ def step(
     Args:
       cfg: the network constants.
       state: current state, x and v (8, 2).
-      feed: Feed_i, (8,), added to both neurons of CPG i.
+      feed: Feed_i, (8,), into neuron 1 of CPG i, and into neuron 2 with the
+        sign ``feed_signs`` gives.
       b: self-inhibition b_i, (8,).
       dt: control period (s), split into cfg.substeps Euler steps.
 
@@ -151,11 +168,13 @@ def step(
     """
     w = jnp.asarray(coupling_matrix(cfg), dtype=state.x.dtype)
     h = dt / cfg.substeps
+    sign2 = jnp.asarray(feed_signs(cfg), dtype=state.x.dtype)
+    feed2 = jnp.stack([feed, sign2 * feed], axis=1)  # (8, 2): Feed_1i, Feed_2i
 
     def euler(s: CPGState, _):
         y = jnp.maximum(s.x, 0.0)
         y_other = y[:, ::-1]
-        drive = -cfg.a * y_other - b[:, None] * s.v + cfg.u + feed[:, None] + w @ y
+        drive = -cfg.a * y_other - b[:, None] * s.v + cfg.u + feed2 + w @ y
         x = s.x + (h / cfg.tau) * (drive - s.x)
         v = s.v + (h / cfg.tau_prime) * (y - s.v)
         return CPGState(x, v), None
