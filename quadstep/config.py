@@ -152,7 +152,7 @@ def save(cfg: Config, path: str | Path) -> None:
 def validate(cfg: Config) -> None:
     """Raise ConfigError for any value that cannot make a run."""
     from quadstep import world as world_mod
-    from quadstep.evolve import STRATEGIES
+    from quadstep.evolve import STRATEGIES, make_strategy
 
     try:
         world_mod.check(cfg.world)
@@ -187,3 +187,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"ann.hidden={cfg.ann.hidden} must be >= 1")
     if not cfg.ann.temperature > 0:
         raise ConfigError(f"ann.temperature={cfg.ann.temperature} must be > 0")
+    try:  # the strategy's own constraints (e.g. open_es needs an even population)
+        make_strategy(ga, cfg.ann.n_genes)
+    except ValueError as e:
+        raise ConfigError(f"ga.population={ga.population}: {e}") from None
