@@ -98,7 +98,7 @@ class Summary(NamedTuple):
     ended (goal reached, fall, or time out) (m).  min_distance (m).  reached:
     the torso came within the goal radius.  fallen: tilted past the limit
     before reaching the goal.  unstable: the physics went non-finite or past
-    sane bounds (``_sane``); the episode stopped there and scores 0, the worst E.
+    sane bounds (``sane``); the episode stopped there and scores 0, the worst E.
     crossed: every foot has been beyond the step's face.  steps_to_goal,
     steps_to_cross: step index (-1: never).  foot_on_step: step index when each
     foot first touched the top of the step (-1: never), (4,).
@@ -144,9 +144,14 @@ class Trajectory(NamedTuple):
     qpos: jax.Array
 
 
-class _Carry(NamedTuple):
-    data: mjx.Data
-    cpg: cpg.CPGState
+class Episode(NamedTuple):
+    """Per-episode bookkeeping carried from step to step (scalars; (4,) per leg).
+
+    The episode rules (eq 9's reward, fall / goal / unstable termination, the
+    feet's crossing and first touch of the step's top) live in ``EpisodeRules``,
+    which the MJX scan and the native MuJoCo loop (``quadstep.native``) both call.
+    """
+
     fitness: jax.Array
     alive: jax.Array
     reached: jax.Array
@@ -158,34 +163,175 @@ class _Carry(NamedTuple):
     foot_on_step: jax.Array  # (4,) int
 
 
+class _Carry(NamedTuple):
+    data: mjx.Data
+    cpg: cpg.CPGState
+    episode: Episode
+
+
 MAX_SPEED = 100.0
 """Largest sane |qvel| (m/s or rad/s); beyond it the integration has blown up."""
 MAX_EXTENT = 50.0
 """Largest sane distance of the torso from the origin (m)."""
 
 
-def _sane(d) -> jax.Array:
-    """The state is finite and within bounds a walking creature can reach."""
-    finite = jnp.isfinite(d.qpos).all() & jnp.isfinite(d.qvel).all()
-    bounded = (jnp.abs(d.qvel).max() < MAX_SPEED) & (jnp.abs(d.qpos[:3]).max() < MAX_EXTENT)
+def sane(qpos, qvel, xp=jnp):
+    """The state is finite and within bounds a walking creature can reach.
+
+    Args:
+      qpos (..., nq), qvel (..., nv): one state or a batch of them.
+      xp: the array module, ``jax.numpy`` (MJX) or ``numpy`` (native MuJoCo).
+
+    Returns:
+      bool (...).
+    """
+    finite = xp.isfinite(qpos).all(axis=-1) & xp.isfinite(qvel).all(axis=-1)
+    bounded = (xp.abs(qvel).max(axis=-1) < MAX_SPEED) & (xp.abs(qpos[..., :3]).max(axis=-1) < MAX_EXTENT)
     return finite & bounded
 
 
-def _contact_maps(world: World, mx) -> tuple[np.ndarray, np.ndarray]:
-    """(ncon, 4) 0/1 matrices: contact c is foot f with the floor / with the step."""
-    geom = np.asarray(mjx.make_data(mx)._impl.contact.geom)
+def contact_geoms(mx) -> np.ndarray:
+    """(ncon, 2) geom ids of each contact slot that ``mjx.collision`` fills, in its order.
+
+    ``mjx.make_data`` leaves the slots' geoms at -1 until a collision pass runs;
+    the ids are fixed by the model, so a jitted pass that returns only them
+    compiles to a constant (XLA drops the geometry).
+    """
+    template = mjx.make_data(mx)
+    return np.asarray(jax.jit(lambda m, d: mjx.collision(m, d)._impl.contact.geom)(mx, template))
+
+
+def _contact_maps(world: World, contact_geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ncon, 4) 0/1 matrices: contact c (geoms ``contact_geom[c]``) is foot f with the floor / the step."""
     feet = world.foot_geoms
     floor = world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0]
     step = world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.STEP_GEOM])[0]
-    on_floor = np.zeros((len(geom), 4), np.float32)
-    on_step = np.zeros((len(geom), 4), np.float32)
-    for c, (g1, g2) in enumerate(geom):
+    on_floor = np.zeros((len(contact_geom), 4), np.float32)
+    on_step = np.zeros((len(contact_geom), 4), np.float32)
+    for c, (g1, g2) in enumerate(contact_geom):
         for f, fg in enumerate(feet):
             if fg in (g1, g2):
                 other = g2 if g1 == fg else g1
                 on_floor[c, f] = other == floor
                 on_step[c, f] = other == step
     return on_floor, on_step
+
+
+class EpisodeRules:
+    """The episode's rules as pure functions of what the physics reports.
+
+    Built once per world and config; the methods are pure JAX functions of one
+    episode (vmap them for a batch).  Both engines call them in the same order
+    each control step i, on the state the physics reports *before* step i is
+    integrated (sensors, sites and contacts one substep behind the state, as
+    ``mj_step`` and ``mjx.step`` leave them):
+
+        contacts -> update -> (controller, physics step) -> mark_unstable
+
+    and ``summary`` at the end.
+    """
+
+    def __init__(self, world: World, cfg: Config, contact_geom: np.ndarray):
+        """contact_geom (ncon, 2): the geoms of each contact slot (``contact_geoms``)."""
+        self.fcfg = cfg.fitness
+        self.on_floor, self.on_step = _contact_maps(world, np.asarray(contact_geom))
+        self.foot_sites = world.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)
+        self.goal_xy = jnp.asarray(world.goal[:2])
+        self.step_x = world.cfg.step_x
+        self.foot_r = float(world.model.geom_size[world.foot_geoms[0], 0])
+        self.step_top = world.step_height
+        self.end_at_goal = self.fcfg.at_goal == "end"
+        self.radius = world.cfg.goal_radius
+        self.start_distance = world.start_distance
+
+    def init(self, dtype) -> Episode:
+        zero = jnp.zeros((), dtype)
+        return Episode(
+            fitness=zero,
+            alive=jnp.array(True),
+            reached=jnp.array(False),
+            unstable=jnp.array(False),
+            last_distance=jnp.asarray(self.start_distance, dtype),
+            min_distance=jnp.asarray(self.start_distance, dtype),
+            crossed=jnp.zeros(4, bool),
+            steps_to_goal=jnp.array(-1, jnp.int32),
+            foot_on_step=jnp.full(4, -1, jnp.int32),
+        )
+
+    def contacts(self, dist: jax.Array, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """From the contact slots' dist (ncon,) (m) and pos (ncon, 3) (m):
+        touching (ncon,) 0/1 float, and foot_step_top (4,) bool, each foot
+        touching the top of the step."""
+        touching = (dist <= 0.0).astype(jnp.float32)
+        top = (pos[:, 2] > self.step_top - 0.25 * self.foot_r).astype(jnp.float32)
+        foot_step_top = (touching * top) @ self.on_step > 0
+        return touching, foot_step_top
+
+    def update(
+        self, ep: Episode, obs: controller.Observation, foot_xyz: jax.Array, foot_step_top: jax.Array, i
+    ) -> tuple[Episode, jax.Array, jax.Array]:
+        """Score control step i (int32) and advance the bookkeeping.
+
+        Args:
+          ep: the bookkeeping so far.
+          obs: the sensors.  foot_xyz (4, 3): foot sites (m).  foot_step_top (4,).
+
+        Returns:
+          (new bookkeeping, reward r of eq 9 for this step, active: the episode
+          was still running at this state).
+        """
+        fcfg = self.fcfg
+        to_goal = self.goal_xy - obs.pos[:2]
+        dist = jnp.linalg.norm(to_goal)
+        cos_a = fitness.heading_cos(obs.heading[:2], to_goal)
+
+        # Is the episode still running at this state?  (ep.unstable: the physics
+        # blew up at an earlier step and has been frozen since.)
+        upright = obs.up_z >= fcfg.min_up_z
+        running = ep.alive & ~(ep.reached & self.end_at_goal)
+        alive = ep.alive & ~ep.unstable & upright
+        active = running & alive
+        reached_now = active & (dist < self.radius) & ~ep.reached
+        reached = ep.reached | reached_now
+        r = jnp.where(active, fitness.step_reward(fcfg, dist, cos_a), 0.0)
+        if self.end_at_goal:
+            r = jnp.where(reached & alive, fcfg.cap, r)
+
+        # Feet: beyond the step face; first touch of the step's top.
+        crossed = ep.crossed | (active & (foot_xyz[:, 0] > self.step_x + self.foot_r))
+        first_top = (ep.foot_on_step < 0) & foot_step_top & active
+        new = Episode(
+            fitness=ep.fitness + r,
+            alive=alive,
+            reached=reached,
+            unstable=ep.unstable,
+            last_distance=jnp.where(active, dist, ep.last_distance),
+            min_distance=jnp.where(active, jnp.minimum(ep.min_distance, dist), ep.min_distance),
+            crossed=crossed,
+            steps_to_goal=jnp.where(reached_now, i, ep.steps_to_goal),
+            foot_on_step=jnp.where(first_top, i, ep.foot_on_step),
+        )
+        return new, r, active
+
+    @staticmethod
+    def mark_unstable(ep: Episode, blew_up: jax.Array) -> Episode:
+        """The physics step just taken was discarded as unstable (``sane``)."""
+        return ep._replace(unstable=ep.unstable | blew_up)
+
+    def summary(self, ep: Episode) -> Summary:
+        crossed_all = ep.crossed.all()
+        return Summary(
+            fitness=jnp.where(ep.unstable, 0.0, ep.fitness),
+            final_distance=ep.last_distance,
+            min_distance=ep.min_distance,
+            reached=ep.reached,
+            fallen=~ep.alive & ~ep.unstable & ~(ep.reached & self.end_at_goal),
+            unstable=ep.unstable,
+            crossed=crossed_all,
+            steps_to_goal=ep.steps_to_goal,
+            steps_to_cross=jnp.where(crossed_all, jnp.max(ep.foot_on_step), -1),
+            foot_on_step=ep.foot_on_step,
+        )
 
 
 def make_rollout(world: World, cfg: Config, record: bool = False):
@@ -195,87 +341,33 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
     that it is not baked into the compiled code.  The function is pure and not
     jitted: vmap and jit it where it is used.
     """
-    fcfg = cfg.fitness
     steps = n_steps(cfg)
     mx0 = mjx.put_model(world.model)
     template = mjx.make_data(mx0)
-    on_floor, on_step = _contact_maps(world, mx0)
-    foot_sites = world.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)
-    goal_xy = jnp.asarray(world.goal[:2])
-    step_x = world.cfg.step_x
-    foot_r = float(world.model.geom_size[world.foot_geoms[0], 0])
-    step_top = world.step_height
-    end_at_goal = fcfg.at_goal == "end"
-    radius = world.cfg.goal_radius
+    rules = EpisodeRules(world, cfg, contact_geoms(mx0))
 
     def rollout(mx, genome: jax.Array, start: Start):
         params = ann.unflatten(cfg.ann, genome)
         dtype = template.qpos.dtype
         data = template.replace(qpos=start.qpos.astype(dtype))
         data = mjx.forward(mx, data)
-        zero = jnp.zeros((), dtype)
-        carry0 = _Carry(
-            data=data,
-            cpg=start.cpg,
-            fitness=zero,
-            alive=jnp.array(True),
-            reached=jnp.array(False),
-            unstable=jnp.array(False),
-            last_distance=jnp.asarray(world.start_distance, dtype),
-            min_distance=jnp.asarray(world.start_distance, dtype),
-            crossed=jnp.zeros(4, bool),
-            steps_to_goal=jnp.array(-1, jnp.int32),
-            foot_on_step=jnp.full(4, -1, jnp.int32),
-        )
+        carry0 = _Carry(data=data, cpg=start.cpg, episode=rules.init(dtype))
 
         def body(c: _Carry, i):
             d = c.data
             obs = controller.observe(world, d.sensordata)
-            to_goal = goal_xy - obs.pos[:2]
-            dist = jnp.linalg.norm(to_goal)
-            cos_a = fitness.heading_cos(obs.heading[:2], to_goal)
-
-            # Is the episode still running at this state?  (c.unstable: the physics
-            # blew up at an earlier step and has been frozen since.)
-            upright = obs.up_z >= fcfg.min_up_z
-            running = c.alive & ~(c.reached & end_at_goal)
-            alive = c.alive & ~c.unstable & upright
-            active = running & alive
-            reached_now = active & (dist < radius) & ~c.reached
-            reached = c.reached | reached_now
-            r = jnp.where(active, fitness.step_reward(fcfg, dist, cos_a), 0.0)
-            if end_at_goal:
-                r = jnp.where(reached & alive, fcfg.cap, r)
-
-            # Feet: beyond the step face; first touch of the step's top.
             contact = d._impl.contact
-            touching = (contact.dist <= 0.0).astype(jnp.float32)
-            top = (contact.pos[:, 2] > step_top - 0.25 * foot_r).astype(jnp.float32)
-            foot_step_top = (touching * top) @ on_step > 0
-            foot_xyz = d.site_xpos[foot_sites]
-            crossed = c.crossed | (active & (foot_xyz[:, 0] > step_x + foot_r))
-            first_top = (c.foot_on_step < 0) & foot_step_top & active
-            foot_on_step = jnp.where(first_top, i, c.foot_on_step)
+            touching, foot_step_top = rules.contacts(contact.dist, contact.pos)
+            foot_xyz = d.site_xpos[rules.foot_sites]
+            ep, r, active = rules.update(c.episode, obs, foot_xyz, foot_step_top, i)
 
             cpg_state, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, c.cpg, obs)
             nd = mjx.step(mx, d.replace(ctrl=ctrl.astype(dtype)))
             # Unstable physics is contained: a step that leaves the state non-finite
             # or past sane bounds is discarded, and the episode stops there.
-            blew_up = ~_sane(nd)
+            blew_up = ~sane(nd.qpos, nd.qvel)
             nd = jax.tree.map(lambda new, old: jnp.where(blew_up, old, new), nd, d)
-            new = _Carry(
-                data=nd,
-                cpg=cpg_state,
-                fitness=c.fitness + r,
-                alive=alive,
-                reached=reached,
-                unstable=c.unstable | blew_up,
-                last_distance=jnp.where(active, dist, c.last_distance),
-                min_distance=jnp.where(active, jnp.minimum(c.min_distance, dist), c.min_distance),
-                crossed=crossed,
-                steps_to_goal=jnp.where(reached_now, i, c.steps_to_goal),
-                foot_on_step=foot_on_step,
-            )
+            new = _Carry(data=nd, cpg=cpg_state, episode=rules.mark_unstable(ep, blew_up))
             if not record:
                 return new, None
             feed, b = ann.cpg_params(out)
@@ -291,26 +383,14 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
                 reward=r,
                 active=active,
                 foot_pos=foot_xyz,
-                contact_floor=(touching @ on_floor) > 0,
-                contact_step=(touching @ on_step) > 0,
+                contact_floor=(touching @ rules.on_floor) > 0,
+                contact_step=(touching @ rules.on_step) > 0,
                 qpos=d.qpos,
             )
             return new, rec
 
         final, traj = jax.lax.scan(body, carry0, jnp.arange(steps, dtype=jnp.int32))
-        crossed_all = final.crossed.all()
-        summary = Summary(
-            fitness=jnp.where(final.unstable, 0.0, final.fitness),
-            final_distance=final.last_distance,
-            min_distance=final.min_distance,
-            reached=final.reached,
-            fallen=~final.alive & ~final.unstable & ~(final.reached & end_at_goal),
-            unstable=final.unstable,
-            crossed=crossed_all,
-            steps_to_goal=final.steps_to_goal,
-            steps_to_cross=jnp.where(crossed_all, jnp.max(final.foot_on_step), -1),
-            foot_on_step=final.foot_on_step,
-        )
+        summary = rules.summary(final.episode)
         return (summary, traj) if record else summary
 
     return rollout

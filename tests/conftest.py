@@ -64,3 +64,11 @@ def tiny_evolver(tiny_world, tiny_cfg, shardings):
     ev = evolve.Evolver(tiny_world, tiny_cfg, seed=0, sharding=batch, replicated=rep)
     mx = jax.device_put(mjx.put_model(tiny_world.model), rep)
     return ev, mx, rep
+
+
+@pytest.fixture(scope="session")
+def tiny_analyser(tiny_world, tiny_cfg):
+    """The MJX analysis path (record=True) for tiny_cfg, 4 starts, compiled once."""
+    from quadstep import analysis
+
+    return analysis.Analyser(tiny_world, tiny_cfg, n=4)
