@@ -1,0 +1,295 @@
+"""How a run reports itself: a progress bar on a terminal, plain lines elsewhere, or nothing.
+
+``Reporter`` is what ``runner.run`` takes as ``log``: call it with a line of
+text for a message, and ``generations(rows, total, steps_per_s, left_s)``
+after each block of generations.  Its mode:
+
+  bar    (a terminal) one live line: generations done, a bar, best and mean E,
+         the best's distance to the goal, env-steps/s and the time left, which
+         keeps counting down between blocks; messages print above it.
+  lines  (not a terminal: a log file, CI, a notebook) a line per block.
+  quiet  nothing (errors still go to stderr, from the CLI).
+
+Optionally every metric also goes to TensorBoard (``tensorboard=DIR``; needs the
+``tensorboard`` extra: ``uv sync --extra tensorboard``).  ``as_reporter(print)``
+wraps a plain callable in a lines-mode reporter, so ``runner.run(log=print)``
+keeps working.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+MODES = ("auto", "bar", "lines", "quiet")
+
+
+def fmt_time(s: float) -> str:
+    """Seconds as 1h02m, 3m05s."""
+    s = int(round(max(0.0, s)))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def generation_line(row: dict, total: int, steps_per_s: float, left_s: float) -> str:
+    """The plain line for the last generation of a block (the ``lines`` mode)."""
+    return (
+        f"gen {row['generation'] + 1:4d}/{total}  best {row['best']:8.1f}  "
+        f"mean {row['mean']:7.1f}  best-ever {row['best_ever']:8.1f}  "
+        f"dist {row['best_final_distance']:.2f} m  "
+        f"{steps_per_s / 1000:6.1f}k steps/s  left {fmt_time(left_s)}"
+    )
+
+
+def bar_line(row: dict, total: int, steps_per_s: float, left_s: float, width: int) -> str:
+    """One terminal line of at most ``width`` characters: counts, bar, figures, ETA."""
+    done = row["generation"] + 1
+    head = f"gen {done}/{total} "
+    tail = (
+        f" {100 * done / total:3.0f}%  best {row['best_ever']:.1f}  mean {row['mean']:.1f}  "
+        f"dist {row['best_final_distance']:.2f} m  {steps_per_s / 1000:.1f}k steps/s  ETA {fmt_time(left_s)}"
+    )
+    room = width - len(head) - len(tail) - 2
+    if room < 10:  # a narrow terminal: drop the bar, then cut
+        return (head + tail.strip())[: max(width - 1, 1)]
+    fill = round(room * done / total)
+    return f"{head}|{'█' * fill}{'·' * (room - fill)}|{tail}"
+
+
+class TensorBoardMissing(RuntimeError):
+    """TensorBoard logging was asked for but the extra is not installed."""
+
+
+def _tb_writer(logdir: str | Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise TensorBoardMissing(
+            "--tensorboard needs the optional tensorboard extra: run `uv sync --extra tensorboard` "
+            "(or `pip install 'quadstep[tensorboard]'`), or leave out --tensorboard"
+        ) from None
+    return SummaryWriter(logdir=str(logdir), flush_secs=10)
+
+
+class Reporter:
+    """Progress of a run (see the module docstring).
+
+    Args:
+      mode: "auto" (bar on a terminal, lines otherwise), "bar", "lines" or "quiet".
+      stream: where text goes (default sys.stdout).
+      emit: for lines mode, a callable taking each line instead of printing it.
+      tensorboard: a directory to write TensorBoard scalars to, or None.
+      refresh_s: how often the bar redraws between blocks (s).
+    """
+
+    def __init__(
+        self,
+        mode: str = "auto",
+        stream: TextIO | None = None,
+        *,
+        emit: Callable[[str], Any] | None = None,
+        tensorboard: str | Path | None = None,
+        refresh_s: float = 1.0,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"progress mode {mode!r}: choose one of {', '.join(MODES)}")
+        self.stream = stream or sys.stdout
+        if mode == "auto":
+            mode = "bar" if _is_terminal(self.stream) else "lines"
+        self.mode = mode
+        self._emit = emit
+        self._tb = _tb_writer(tensorboard) if tensorboard else None
+        self.tensorboard = Path(tensorboard) if tensorboard else None
+        self._lock = threading.Lock()
+        self._state: tuple[dict, int, float, float, float] | None = None  # row, total, sps, left, at
+        self._shown = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._refresh_s = refresh_s
+
+    # -- messages -----------------------------------------------------------------------
+    def __call__(self, message: str) -> None:
+        """Print a message (above the bar, if there is one)."""
+        if self.mode == "quiet":
+            return
+        if self._emit is not None:
+            self._emit(message)
+            return
+        with self._lock:
+            self._clear()
+            print(message, file=self.stream, flush=True)
+            self._draw()
+
+    # -- generations ---------------------------------------------------------------------
+    def generations(self, rows: Sequence[dict], total: int, steps_per_s: float, left_s: float) -> None:
+        """After a block: rows are its metrics rows (dicts as metrics.csv holds, oldest first)."""
+        if self._tb is not None:
+            for row in rows:
+                step = int(row["generation"])
+                for k, v in row.items():
+                    if k != "generation" and isinstance(v, int | float):
+                        self._tb.add_scalar(_tb_tag(k), v, step)
+        if not rows or self.mode == "quiet":
+            return
+        last = rows[-1]
+        if self.mode == "lines":
+            self(generation_line(last, total, steps_per_s, left_s))
+            return
+        with self._lock:
+            self._state = (last, total, steps_per_s, left_s, time.monotonic())
+            self._clear()
+            self._draw()
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        """End the bar (leave its last state on screen) and flush TensorBoard."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2)
+        with self._lock:
+            if self._shown:
+                print(file=self.stream, flush=True)
+                self._shown = False
+            self._state = None
+        if self._tb is not None:
+            self._tb.flush()
+            self._tb.close()
+            self._tb = None
+
+    def __enter__(self) -> Reporter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the bar ---------------------------------------------------------------------------
+    def _draw(self) -> None:
+        if self.mode != "bar" or self._state is None:
+            return
+        row, total, sps, left, at = self._state
+        if row["generation"] + 1 >= total:
+            left_now = 0.0
+        else:
+            left_now = max(0.0, left - (time.monotonic() - at))
+        width = shutil.get_terminal_size((100, 24)).columns
+        self.stream.write("\r" + bar_line(row, total, sps, left_now, width))
+        self.stream.flush()
+        self._shown = True
+
+    def _clear(self) -> None:
+        if self._shown:
+            self.stream.write("\r\x1b[2K")
+            self._shown = False
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self._refresh_s):
+            with self._lock:
+                if self._state is not None:
+                    self._clear()
+                    self._draw()
+
+
+def _tb_tag(key: str) -> str:
+    group = (
+        "fitness" if key in ("best", "mean", "std", "worst", "q25", "median", "q75", "best_ever") else "run"
+    )
+    return f"{group}/{key}"
+
+
+def _is_terminal(stream: TextIO) -> bool:
+    import os
+
+    try:
+        return stream.isatty() and os.environ.get("TERM", "") != "dumb"
+    except (AttributeError, ValueError):
+        return False
+
+
+def as_reporter(log: Callable[[str], Any] | Reporter | None) -> Reporter:
+    """A Reporter from runner.run's ``log``: itself, a lines-mode wrapper of a callable, or quiet."""
+    if isinstance(log, Reporter):
+        return log
+    if log is None:
+        return Reporter("quiet")
+    return Reporter("lines", emit=log)
+
+
+def config_text(cfg, default=None, width: int = 100) -> str:
+    """The resolved config, one line per section; fields that differ from ``default`` get a *."""
+    import dataclasses
+    import json
+
+    from quadstep import config as config_mod
+
+    default = default or config_mod.default_config()
+    lines = ["config (* differs from the default):"]
+    for sec in dataclasses.fields(cfg):
+        ours, theirs = getattr(cfg, sec.name), getattr(default, sec.name)
+        parts = []
+        for f in dataclasses.fields(ours):
+            v = getattr(ours, f.name)
+            mark = "*" if v != getattr(theirs, f.name) else ""
+            parts.append(f"{mark}{f.name}={json.dumps(v)}")
+        lines.append(
+            textwrap.fill(
+                " ".join(parts), width=width, initial_indent=f"  {sec.name}: ", subsequent_indent=" " * 6
+            )
+        )
+    return "\n".join(lines)
+
+
+FILE_NOTES = {
+    "config.json": "the resolved config (--config it to run again)",
+    "run.json": "seed, command line, versions, devices, timings",
+    "metrics.csv": "one row per generation",
+    "best.npz": "the best genome",
+    "summary.json": "the best genome on held-out starts: success, distances",
+    "fitness.png": "fitness per generation",
+    "fitness_spread.png": "the population's fitness spread per generation",
+    "path.png": "torso paths from held-out starts, from above",
+    "joint2.png": "joint-2 angles, front and hind legs",
+    "best.mp4": "video of the best individual",
+    "best.gif": "the same, as a GIF",
+    "checkpoints": "checkpoints (for --resume)",
+    "tensorboard": "TensorBoard logs (tensorboard --logdir ...)",
+    "episode.json": "the episode's figures",
+    "episode.mp4": "video of the episode",
+    "episode.gif": "the same, as a GIF",
+    "cpg.png": "CPG outputs and their phase lags",
+    "gait.png": "gait diagram: which foot is on the ground when",
+    "torso.png": "torso height and pitch",
+}
+
+
+def files_text(out: str | Path, title: str | None = None) -> str:
+    """What a run (or evaluation) directory holds: one line per file, with its size and what it is."""
+    out = Path(out)
+    lines = [title or f"wrote {out}/"]
+    if not out.is_dir():
+        return lines[0]
+    entries = sorted(out.iterdir(), key=lambda p: (p.is_dir(), p.name))
+    width = max((len(p.name) for p in entries), default=0) + 1
+    for p in entries:
+        if p.is_dir():
+            size = f"{sum(1 for _ in p.iterdir())} files"
+            name = p.name + "/"
+        else:
+            size = _size(p.stat().st_size)
+            name = p.name
+        lines.append(f"  {name:<{width}} {size:>9}  {FILE_NOTES.get(p.name, '')}".rstrip())
+    return "\n".join(lines)
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n} B"
