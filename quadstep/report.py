@@ -12,8 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def final_evaluation(world, cfg, seed, best, best_fit, best_gen, out: Path, plots: bool, metrics) -> dict:
-    """Re-evaluate the best genome, judge it on held-out starts, draw the plots."""
+def final_evaluation(
+    world, cfg, seed, best, best_fit, best_gen, out: Path, plots: bool, metrics, video: bool = False
+) -> dict:
+    """Re-evaluate the best genome, judge it on held-out starts, draw the plots; with
+    ``video``, film it from the first held-out start it succeeds from (best.mp4)."""
     import jax.numpy as jnp
     import numpy as np
 
@@ -57,8 +60,10 @@ def final_evaluation(world, cfg, seed, best, best_fit, best_gen, out: Path, plot
             ),
         },
     }
+    pick = int(np.argmax(ok)) if ok.any() else 0
     if plots and metrics:
         plots_mod.fitness_curve(metrics, out / "fitness.png")
+        plots_mod.fitness_spread(metrics, out / "fitness_spread.png")
         plots_mod.path_top_view(
             world,
             held.trajectory.pos,
@@ -66,11 +71,38 @@ def final_evaluation(world, cfg, seed, best, best_fit, best_gen, out: Path, plot
             out / "path.png",
             title=f"Best individual from {len(ok)} held-out starts: {int(ok.sum())} succeed",
         )
-        pick = int(np.argmax(ok)) if ok.any() else 0
         plots_mod.joint2_angles(
             held.trajectory.qpos_joints[pick],
             held.trajectory.active[pick],
             out / "joint2.png",
             world.cfg.timestep,
         )
+    if video:
+        summary["video"] = best_video(world, cfg, held, pick, out / "best.mp4")
     return summary
+
+
+def best_video(world, cfg, evaluation, i: int, path: Path) -> dict:
+    """Film episode i of an Evaluation to path; what was written, or why not (never raises
+    for a missing OpenGL context: a finished run is not lost to its video)."""
+    import time
+
+    import jax
+
+    from quadstep import video as video_mod
+
+    t0 = time.perf_counter()
+    summary = jax.tree.map(lambda x: x[i], evaluation.summary)
+    try:
+        video_mod.episode_video(
+            world,
+            evaluation.trajectory.qpos[i],
+            path,
+            cfg=cfg.video,
+            timestep=world.cfg.timestep,
+            active=evaluation.trajectory.active[i],
+            summary=summary,
+        )
+    except (video_mod.VideoError, ValueError, OSError) as e:
+        return {"error": f"no video: {e}"}
+    return {"file": path.name, "heldout_start": i, "render_s": round(time.perf_counter() - t0, 1)}

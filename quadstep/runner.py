@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from quadstep import __version__, checkpoint, devices
+from quadstep import __version__, checkpoint, devices, progress
 
 RUN_FILES = (
     "config.json",
@@ -41,6 +41,8 @@ RUN_FILES = (
     "fitness.png",
     "path.png",
     "joint2.png",
+    "fitness_spread.png",
+    "best.mp4",
 )
 METRIC_FIELDS = (
     "generation",
@@ -250,8 +252,9 @@ def run(
     checkpoint_every: int | None = None,
     keep_checkpoints: int = checkpoint.KEEP,
     plots: bool = True,
+    video: bool = True,
     n_devices: int | None = None,
-    log: Callable[[str], None] = print,
+    log: Callable[[str], None] | progress.Reporter = print,
     argv: list[str] | None = None,
 ) -> RunResult:
     """Evolve with cfg and seed; write the run directory ``out``; return its summary.
@@ -262,7 +265,9 @@ def run(
     in ``out`` (same cfg and seed) from its newest good checkpoint, or from the
     start if it has none; the result is bit for bit that of an uninterrupted run.
     Bad input raises ConfigError, WorldError, UsageError or CheckpointError
-    before anything in ``out`` is written.
+    before anything in ``out`` is written.  video: film the best individual
+    (best.mp4).  log: a ``progress.Reporter`` (bar, lines, quiet), or any
+    callable taking a line of text.
     """
     import jax
     import numpy as np
@@ -273,6 +278,7 @@ def run(
     from quadstep._mjx import mjx
 
     config_mod.validate(cfg)
+    log = progress.as_reporter(log)
     if checkpoint_every is not None and checkpoint_every < 1:
         raise UsageError(f"--checkpoint-every {checkpoint_every}: must be >= 1 (generations)")
     if keep_checkpoints < 1:
@@ -337,6 +343,7 @@ def run(
         log(f"resumed at generation {start_gen}: every generation is done; finishing the run")
     else:
         t0 = time.perf_counter()
+        log(f"compiling {cfg.ga.generations_per_call} generations as one call (cached for these shapes)...")
         block = evolver.block.lower(mx, state, total).compile()
         meta["compile_s"] = round(time.perf_counter() - t0, 2)
         resumed = (
@@ -375,12 +382,7 @@ def run(
                     last_ckpt = gen
                 last = metrics[-1]
                 left = (cfg.ga.generations - last["generation"] - 1) * float(np.median(gen_walls))
-                log(
-                    f"gen {last['generation'] + 1:4d}/{cfg.ga.generations}  best {last['best']:8.1f}  "
-                    f"mean {last['mean']:7.1f}  best-ever {last['best_ever']:8.1f}  "
-                    f"dist {last['best_final_distance']:.2f} m  "
-                    f"{steps_per_gen / per_gen / 1000:6.1f}k steps/s  left {_fmt_time(left)}"
-                )
+                log.generations(metrics[-n:], cfg.ga.generations, steps_per_gen / per_gen, left)
                 if caught:
                     raise Interrupted(out, gen, cfg.ga.generations, caught[0])
     run_s = time.perf_counter() - t_run
@@ -400,7 +402,14 @@ def run(
     )
     from quadstep.report import final_evaluation
 
-    summary = final_evaluation(world, cfg, seed, best, best_fit, best_gen, out, plots, metrics)
+    log.close()  # the bar ends here; what follows prints plain lines
+    log(
+        f"final evaluation: the best genome from {cfg.success.heldout_starts} held-out starts"
+        + (", and its video" if video else "")
+    )
+    summary = final_evaluation(world, cfg, seed, best, best_fit, best_gen, out, plots, metrics, video)
+    if "error" in summary.get("video", {}):
+        log(f"warning: {summary['video']['error']}")
     summary["run"] = {k: meta[k] for k in ("compile_s", "run_s", "median_env_steps_per_s")}
     _write_json(out / "summary.json", summary)
     meta["finished"] = now()

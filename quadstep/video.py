@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -307,12 +308,16 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
         ffmpeg_log_level="error",
     )
     n = 0
-    try:
-        for f in frames:
-            writer.append_data(f)
-            n += 1
-    finally:
-        writer.close()
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec at once, in C), which
+        # Python warns about under JAX's threads; nothing runs between the fork and the exec
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        try:
+            for f in frames:
+                writer.append_data(f)
+                n += 1
+        finally:
+            writer.close()
     if n == 0:
         path.unlink(missing_ok=True)
         raise ValueError("no frames to write")
