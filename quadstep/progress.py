@@ -65,7 +65,8 @@ class TensorBoardMissing(RuntimeError):
     """TensorBoard logging was asked for but the extra is not installed."""
 
 
-def _tb_writer(logdir: str | Path):
+def _tb_writer_class():
+    """tensorboardX's SummaryWriter, or TensorBoardMissing saying how to install it."""
     try:
         from tensorboardX import SummaryWriter
     except ImportError:
@@ -73,7 +74,7 @@ def _tb_writer(logdir: str | Path):
             "--tensorboard needs the optional tensorboard extra: run `uv sync --extra tensorboard` "
             "(or `pip install 'quadstep[tensorboard]'`), or leave out --tensorboard"
         ) from None
-    return SummaryWriter(logdir=str(logdir), flush_secs=10)
+    return SummaryWriter
 
 
 class Reporter:
@@ -103,7 +104,10 @@ class Reporter:
             mode = "bar" if _is_terminal(self.stream) else "lines"
         self.mode = mode
         self._emit = emit
-        self._tb = _tb_writer(tensorboard) if tensorboard else None
+        # checked now (a missing extra fails before the run starts), opened at the first
+        # generation (nothing is written into a run directory that a bad input stops)
+        self._tb_class = _tb_writer_class() if tensorboard else None
+        self._tb = None
         self.tensorboard = Path(tensorboard) if tensorboard else None
         self._lock = threading.Lock()
         self._state: tuple[dict, int, float, float, float] | None = None  # row, total, sps, left, at
@@ -128,6 +132,8 @@ class Reporter:
     # -- generations ---------------------------------------------------------------------
     def generations(self, rows: Sequence[dict], total: int, steps_per_s: float, left_s: float) -> None:
         """After a block: rows are its metrics rows (dicts as metrics.csv holds, oldest first)."""
+        if self._tb is None and self._tb_class is not None:
+            self._tb = self._tb_class(logdir=str(self.tensorboard), flush_secs=10)
         if self._tb is not None:
             for row in rows:
                 step = int(row["generation"])
@@ -162,6 +168,7 @@ class Reporter:
             self._tb.flush()
             self._tb.close()
             self._tb = None
+        self._tb_class = None
 
     def __enter__(self) -> Reporter:
         return self

@@ -98,6 +98,8 @@ def prepare_run_dir(out: Path, overwrite: bool) -> None:
             (out / f).unlink()
     if overwrite and (out / checkpoint.CKPT_DIR).is_dir():
         shutil.rmtree(out / checkpoint.CKPT_DIR)
+    if overwrite and (out / "tensorboard").is_dir():  # a new run's curves, not two runs' mixed
+        shutil.rmtree(out / "tensorboard")
     checkpoint.remove_temporaries(out)
 
 

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from quadstep import devices
+from quadstep import devices, progress
 from quadstep.checkpoint import CheckpointError
 from quadstep.runner import (
     Interrupted,
@@ -30,24 +30,56 @@ from quadstep.runner import (
 )
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, unless its help already names it or it has none."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if isinstance(action, argparse._StoreTrueAction):
+            return text + " (default: off)"
+        if action.default is None or action.default == []:
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from quadstep.config import default_config
+
+    d = default_config()
     p = argparse.ArgumentParser(
         prog="python -m quadstep.train",
         description="Evolve a CPG+ANN gait that walks the quadruped over the step to the goal.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         epilog="Any config field can be set with --set SECTION.FIELD=VALUE (repeatable); "
         "--list-keys prints them all with their defaults.",
     )
     p.add_argument(
-        "--population", type=int, default=None, help="genomes per generation (ga.population; default 128)"
+        "--population",
+        type=int,
+        default=None,
+        help=f"genomes per generation (ga.population; default {d.ga.population})",
     )
-    p.add_argument("--generations", type=int, default=None, help="generations (ga.generations; default 100)")
+    p.add_argument(
+        "--generations",
+        type=int,
+        default=None,
+        help=f"generations (ga.generations; default {d.ga.generations})",
+    )
     p.add_argument("--seed", type=int, default=None, help="seed of every random draw in the run (default 0)")
     p.add_argument(
-        "--strategy", default=None, help="ga.strategy: elitist_ga (default), simple_ga, gesmr_ga, cma_es, ..."
+        "--strategy",
+        default=None,
+        help=f"ga.strategy: elitist_ga, simple_ga, gesmr_ga, cma_es, ... (default {d.ga.strategy})",
     )
     p.add_argument("--out", default=None, help="run directory (default: runs/seed<SEED>-<time>)")
-    p.add_argument("--config", default=None, help="JSON config file (e.g. a run's config.json) to start from")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="JSON config file to start from (e.g. a run's config.json; default: the built-in defaults, "
+        "which --list-keys prints); the flags and --set apply on top",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -74,6 +106,24 @@ def build_parser() -> argparse.ArgumentParser:
         "--devices", type=int, default=0, help="devices to shard over (0: all; on CPU one per core)"
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--no-video", action="store_true", help="skip best.mp4, the video of the best individual at the end"
+    )
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="print nothing but errors (default: a progress bar on a terminal, a line per block otherwise)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="DIR",
+        help="also log every metric to TensorBoard, in DIR (default when given without DIR: "
+        "RUN_DIR/tensorboard); needs the extra: uv sync --extra tensorboard",
+    )
     p.add_argument(
         "--cache-dir",
         default=None,
@@ -132,18 +182,31 @@ def main(argv: list[str] | None = None) -> int:
             seed = 0 if args.seed is None else args.seed
             out = Path(args.out or f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
         enable_compilation_cache(default_cache_dir() if args.cache_dir is None else args.cache_dir)
-        run(
-            cfg,
-            seed,
-            out,
-            overwrite=args.overwrite,
-            resume=bool(args.resume),
-            checkpoint_every=args.checkpoint_every,
-            plots=not args.no_plots,
-            n_devices=args.devices or None,
-            argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
-        )
-    except (config_mod.ConfigError, UsageError, WorldError, CheckpointError) as e:
+        tb = None if args.tensorboard is None else (args.tensorboard or out / "tensorboard")
+        with progress.Reporter("quiet" if args.quiet else "auto", tensorboard=tb) as report:
+            report(progress.config_text(cfg))
+            run(
+                cfg,
+                seed,
+                out,
+                overwrite=args.overwrite,
+                resume=bool(args.resume),
+                checkpoint_every=args.checkpoint_every,
+                plots=not args.no_plots,
+                video=not args.no_video,
+                n_devices=args.devices or None,
+                log=report,
+                argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
+            )
+            report(progress.files_text(out))
+            report(f"watch it walk: python -m quadstep.evaluate {out}")
+    except (
+        config_mod.ConfigError,
+        UsageError,
+        WorldError,
+        CheckpointError,
+        progress.TensorBoardMissing,
+    ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except Interrupted as e:
