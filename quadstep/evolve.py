@@ -310,12 +310,15 @@ class Evolver:
         return es, m
 
     def _block(self, mx, es: EvolveState, n_total) -> tuple[EvolveState, GenMetrics]:
+        # jitted so that skip's eval_shape reuses the branch's trace (tracing is most of a warm start)
+        generation = jax.jit(self._generation)
+
         def one(es, _):
             def skip(es):
-                _, m = jax.eval_shape(self._generation, mx, es)
+                _, m = jax.eval_shape(generation, mx, es)
                 return es, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
 
-            return jax.lax.cond(es.generation < n_total, lambda e: self._generation(mx, e), skip, es)
+            return jax.lax.cond(es.generation < n_total, lambda e: generation(mx, e), skip, es)
 
         es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
         if self.replicated is not None:
