@@ -25,6 +25,7 @@ instability guard, which rewinds time) or that raises counts as unstable too.
 
 from __future__ import annotations
 
+import time
 from typing import TYPE_CHECKING
 
 import jax
@@ -51,6 +52,9 @@ class Native:
     Build once and call ``run`` many times (the bench does): the batch, its
     bound arrays and the compiled step are reused.  ``run`` takes one genome
     and one start per simulation; ``evaluate`` below makes population x starts.
+    After a run, ``timing`` holds its seconds in the controller call (JAX,
+    including its dispatch), in the physics (``Batch.step`` and the stability
+    check) and on the host (the copies between them).
 
     Args:
       world, cfg: the world and config (cfg.rollout.episode_seconds sets the steps).
@@ -64,6 +68,7 @@ class Native:
             raise ValueError(f"nsim={nsim}: a native batch needs at least one simulation")
         self.world, self.cfg, self.nsim, self.record = world, cfg, int(nsim), record
         self.steps = rollout.n_steps(cfg)
+        self.timing: dict[str, float] = {}
         self.batch = mujoco.batch.Batch(world.model, self.nsim, nthread=nthread)
         b = self.batch
         self._state = {f: b.bind(f) for f in _STATE}
@@ -157,26 +162,31 @@ class Native:
         blew_up = np.zeros(self.nsim, bool)
         geoms = self._cgeoms
         recs, qpos_rec = [], []
+        t_ctrl = t_phys = 0.0
+        t_run = time.perf_counter()
         for i in range(self.steps):
-            foot_xyz = self._site_xpos[:, self.rules.foot_sites]
-            cpg_state, ep, ctrl, rec = self._step(
-                params,
-                cpg_state,
-                ep,
-                blew_up,
+            inputs = (
                 self._sensordata.astype(np.float32),
-                foot_xyz.astype(np.float32),
+                self._site_xpos[:, self.rules.foot_sites].astype(np.float32),
                 self._geom_xpos[:, geoms].astype(np.float32),
                 self._geom_xmat[:, geoms].astype(np.float32),
-                np.int32(i),
             )
+            t0 = time.perf_counter()
+            cpg_state, ep, ctrl, rec = self._step(params, cpg_state, ep, blew_up, *inputs, np.int32(i))
+            ctrl = np.asarray(ctrl)
+            t1 = time.perf_counter()
             if self.record:
                 recs.append(jax.device_get(rec))
                 qpos_rec.append(state["qpos"].copy())
             prev = {f: a.copy() for f, a in state.items()}
-            self._ctrl[:] = np.asarray(ctrl)
+            self._ctrl[:] = ctrl
+            t2 = time.perf_counter()
             blew_up = self._physics_step(prev, dt)
+            t_ctrl += t1 - t0
+            t_phys += time.perf_counter() - t2
         ep = self._mark(ep, blew_up)
+        total = time.perf_counter() - t_run
+        self.timing = {"controller": t_ctrl, "physics": t_phys, "host": total - t_ctrl - t_phys}
         summary = jax.tree.map(np.asarray, self._summary(ep))
         if not self.record:
             return summary, None
