@@ -154,6 +154,14 @@ def resolve_config(args, base=None):
     return cfg
 
 
+def one_line(text: str) -> str:
+    """A message of several lines (MuJoCo's XML errors) as one: joined by '; '."""
+    msg = ""
+    for line in filter(None, (part.strip() for part in text.splitlines())):
+        msg += ("" if not msg else " " if msg.endswith(":") else "; ") + line
+    return msg
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep import config as config_mod
@@ -207,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         CheckpointError,
         progress.TensorBoardMissing,
     ) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except Interrupted as e:
         print(str(e), file=sys.stderr)
