@@ -19,6 +19,7 @@ sets that default when neither MUJOCO_GL nor DISPLAY is set.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import warnings
@@ -148,6 +149,7 @@ def _add_geom(scene, gtype, size, pos, mat, rgba) -> None:
         np.asarray(rgba, np.float32),
     )
     g.category = mujoco.mjtCatBit.mjCAT_DECOR
+    g.segid = -1  # not a model object (segmentation shows it as background)
     scene.ngeom += 1
 
 
@@ -227,11 +229,14 @@ def render(
     every: int = 1,
     captions: Sequence[str] | None = None,
     size: tuple[int, int] | None = None,
+    segmentation: bool = False,
 ) -> Iterator[np.ndarray]:
     """Yield RGB frames (H, W, 3) uint8 of every ``every``-th row of qpos (T, nq).
 
     ``size`` (width, height) overrides cfg's; ``captions`` (T,) strings are drawn
-    on the frames they belong to.
+    on the frames they belong to.  With ``segmentation`` the frames are instead
+    (H, W, 2) int32: the id and ``mjtObj`` type of the object seen at each pixel
+    (-1 for none), e.g. to check what the camera shows.
     """
     cfg = cfg or VideoConfig()
     timestep = timestep or float(world.model.opt.timestep)
@@ -257,6 +262,9 @@ def render(
     else:
         camera = cfg.camera
         targets = None
+    if segmentation:
+        renderer.enable_segmentation_rendering()
+        captions = None
     font = _font(max(10, height // 24)) if captions is not None else None
     try:
         for t in range(0, len(qpos), every):
@@ -308,10 +316,7 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
         ffmpeg_log_level="error",
     )
     n = 0
-    with warnings.catch_warnings():
-        # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec at once, in C), which
-        # Python warns about under JAX's threads; nothing runs between the fork and the exec
-        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+    with _ffmpeg_quietly():
         try:
             for f in frames:
                 writer.append_data(f)
@@ -322,6 +327,15 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
         path.unlink(missing_ok=True)
         raise ValueError("no frames to write")
     return path
+
+
+@contextlib.contextmanager
+def _ffmpeg_quietly():
+    """imageio-ffmpeg starts ffmpeg with subprocess (fork and exec at once, in C), which Python
+    warns about once JAX's threads run; nothing runs between that fork and the exec."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        yield
 
 
 def episode_video(
@@ -370,7 +384,8 @@ def read_frames(path: str | Path) -> np.ndarray:
     path = Path(path)
     if path.suffix.lower() == ".gif":
         return np.stack([f[..., :3] for f in iio.imiter(path)])
-    return np.stack(list(iio.imiter(path, plugin="FFMPEG")))
+    with _ffmpeg_quietly():
+        return np.stack(list(iio.imiter(path, plugin="FFMPEG")))
 
 
 __all__ = [
