@@ -63,11 +63,21 @@ class Run:
     genome_source: str
     best: dict = field(default_factory=dict)
     metrics: list[dict] = field(default_factory=list)
+    _analyser: object = field(default=None, repr=False, compare=False)
 
     @property
     def dt(self) -> float:
         """Seconds per step."""
         return float(self.world.cfg.timestep)
+
+    def analyser(self):
+        """The MJX ``analysis.Analyser`` of this run's config, built once (its rollout compiles
+        at the first episode, or loads from the compilation cache)."""
+        if self._analyser is None:
+            from quadstep import analysis
+
+            self._analyser = analysis.Analyser(self.world, self.cfg)
+        return self._analyser
 
 
 def read_metrics(path: str | Path) -> list[dict]:
@@ -232,13 +242,21 @@ def starts_of(run: Run, which: str = "heldout"):
 
 
 def episode(
-    run: Run, start: int = 0, *, starts: str = "heldout", engine: str = "mjx", seconds: float | None = None
+    run: Run,
+    start: int = 0,
+    *,
+    starts: str = "heldout",
+    engine: str = "mjx",
+    seconds: float | None = None,
+    analyser=None,
 ) -> Episode:
     """Run the genome for one episode from start ``start`` of ``starts`` on ``engine``.
 
     seconds: episode length (default: the run's rollout.episode_seconds).  On MJX
     the jitted analysis rollout is the one training's final evaluation used
     (same config), so the persistent compilation cache usually has it.
+    analyser: an ``analysis.Analyser`` of this run's config to reuse (its
+    compiled rollout), e.g. ``run.analyser()`` across several episodes.
     """
     import dataclasses
 
@@ -264,7 +282,9 @@ def episode(
     one = jax.tree.map(lambda x: x[start : start + 1], all_starts)
     t0 = time.perf_counter()
     if engine == "mjx":
-        ev = analysis.Analyser(run.world, run.cfg).evaluate(run.genome, one)
+        if analyser is None or seconds is not None:
+            analyser = run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg)
+        ev = analyser.evaluate(run.genome, one)
     else:
         from quadstep import native
 

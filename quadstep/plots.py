@@ -230,6 +230,18 @@ def cpg_phases(
     return _save(fig, path)
 
 
+def contact_runs(mask: np.ndarray, dt: float) -> list[tuple[float, float]]:
+    """(start, duration) in seconds of each run of True in a (T,) bool mask: a gait diagram's bars."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]]).astype(int)
+    edges = np.nonzero(np.diff(m))[0]
+    return [(a * dt, (b - a) * dt) for a, b in zip(edges[0::2], edges[1::2], strict=True)]
+
+
+def pitch_deg(heading: np.ndarray) -> np.ndarray:
+    """Torso pitch (deg, nose up > 0) from its x axis in the world frame, (..., 3) -> (...)."""
+    return np.degrees(np.arcsin(np.clip(np.asarray(heading)[..., 2], -1.0, 1.0)))
+
+
 def gait_diagram(
     contact_floor: np.ndarray,
     contact_step: np.ndarray,
@@ -249,18 +261,11 @@ def gait_diagram(
     floor = np.asarray(contact_floor, bool)[:n]
     step = np.asarray(contact_step, bool)[:n]
     fig, ax = plt.subplots(figsize=(8, 2.8))
-
-    def bars(mask):
-        """(start, length) runs of True, in seconds."""
-        m = np.concatenate([[False], mask, [False]]).astype(int)
-        edges = np.nonzero(np.diff(m))[0]
-        return [(a * dt, (b - a) * dt) for a, b in zip(edges[0::2], edges[1::2], strict=True)]
-
     legs = list(range(4))
     for row, f in enumerate(legs):
         y = len(legs) - 1 - row
-        ax.broken_barh(bars(floor[:, f]), (y - 0.35, 0.7), color="0.25")
-        ax.broken_barh(bars(step[:, f]), (y - 0.35, 0.7), color=COLORS[C.LEGS[f]])
+        ax.broken_barh(contact_runs(floor[:, f], dt), (y - 0.35, 0.7), color="0.25")
+        ax.broken_barh(contact_runs(step[:, f], dt), (y - 0.35, 0.7), color=COLORS[C.LEGS[f]])
     ax.set_yticks([len(legs) - 1 - r for r in range(len(legs))], [C.LEGS[f] for f in legs])
     ax.set_xlim(0, n * dt)
     ax.set_xlabel("time (s)")
@@ -296,7 +301,7 @@ def torso_motion(
     """
     n = _episode_end(active, len(pos))
     pos = np.asarray(pos)[:n]
-    pitch = np.degrees(np.arcsin(np.clip(np.asarray(heading)[:n, 2], -1.0, 1.0)))
+    pitch = pitch_deg(np.asarray(heading)[:n])
     t = np.arange(n) * dt
     fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     axes[0].plot(t, pos[:, 2] * 100, color="tab:blue", lw=1.2, label="torso height")

@@ -72,3 +72,47 @@ def tiny_analyser(tiny_world, tiny_cfg):
     from quadstep import analysis
 
     return analysis.Analyser(tiny_world, tiny_cfg, n=4)
+
+
+TINY_TRAIN = [
+    "--population", "8",
+    "--generations", "3",
+    "--set", "ga.generations_per_call=2",
+    "--set", "ga.elites=2",
+    "--set", "rollout.n_starts=2",
+    "--set", "rollout.episode_seconds=1.0",
+    "--set", "success.heldout_starts=4",
+    "--seed", "3",
+]  # fmt: skip
+"""The train CLI's tiny run (tiny_cfg's shapes; test_train_cli uses the same, so the
+session's compilation cache compiles its generation block once)."""
+
+
+def run_cli(module, args, cache_dir, **kw):
+    """``python -m quadstep.<module> ARGS`` in a subprocess sharing the session's compilation
+    cache; the CLI sets its own device count.  Returns the CompletedProcess."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, QUADSTEP_CACHE_DIR=cache_dir)
+    env.pop("XLA_FLAGS", None)
+    root = Path(__file__).resolve().parent.parent
+    return subprocess.run(
+        [sys.executable, "-m", f"quadstep.{module}", *args],
+        cwd=kw.pop("cwd", root), env=env, capture_output=True, text=True, timeout=600, **kw,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, cache_dir):
+    """A finished tiny training run, made once by the train CLI with a small video:
+    (run_dir, CompletedProcess).  Evaluation, notebook and progress tests read it."""
+    out = tmp_path_factory.mktemp("tiny-run") / "run"
+    p = run_cli(
+        "train",
+        [*TINY_TRAIN, "--set", "video.width=160", "--set", "video.height=96", "--out", str(out)],
+        cache_dir,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    return out, p
