@@ -190,6 +190,8 @@ class GenMetrics(NamedTuple):
     """Per-generation figures (scalars), fitness is E (higher is better).
 
     best, mean, std, worst, q25, median, q75: of the population's fitness.
+    best_genome (G,): the generation's best genome (the run keeps those that
+    raised the best-so-far, ``best_history.npz``).
     """
 
     generation: jax.Array
@@ -206,6 +208,7 @@ class GenMetrics(NamedTuple):
     reached: jax.Array
     fallen: jax.Array
     unstable: jax.Array
+    best_genome: jax.Array
 
 
 class Keys(NamedTuple):
@@ -306,6 +309,7 @@ class Evolver:
             reached=summary.reached.mean(),
             fallen=summary.fallen.mean(),
             unstable=summary.unstable.sum(),
+            best_genome=asked[i],
         )
         return es, m
 

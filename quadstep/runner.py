@@ -43,7 +43,10 @@ RUN_FILES = (
     "joint2.png",
     "fitness_spread.png",
     "best.mp4",
+    "best_history.npz",
 )
+HISTORY_FILE = "best_history.npz"
+"""Every genome that raised the best-so-far fitness: generation (n,), genome (n, G), fitness (n,)."""
 METRIC_FIELDS = (
     "generation",
     "best",
@@ -224,6 +227,36 @@ def _write_metrics(path: Path, rows: list[dict]) -> None:
     checkpoint.atomic_write_text(path, buf.getvalue())
 
 
+def metric_row(m, j: int) -> dict:
+    """Row j of a block's GenMetrics as Python scalars (without the best genome)."""
+    import numpy as np
+
+    return {f: np.asarray(getattr(m, f)[j]).item() for f in m._fields if f != "best_genome"}
+
+
+def _write_history(path: Path, history: list) -> None:
+    import numpy as np
+
+    gens = np.array([h[0] for h in history], np.int32)
+    genomes = np.array([h[1] for h in history], np.float32).reshape(len(history), -1)
+    fits = np.array([h[2] for h in history], np.float32)
+    checkpoint.atomic_write(path, lambda fh: np.savez(fh, generation=gens, genome=genomes, fitness=fits))
+
+
+def _read_history(path: Path, before: int) -> list:
+    """The history entries of generations < before (a resumed run redoes the rest)."""
+    import numpy as np
+
+    if not path.is_file():
+        return []
+    with np.load(path, allow_pickle=False) as z:
+        return [
+            (int(g), x, float(f))
+            for g, x, f in zip(z["generation"], z["genome"], z["fitness"], strict=True)
+            if g < before
+        ]
+
+
 def _write_json(path: Path, obj) -> None:
     checkpoint.atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
@@ -359,6 +392,7 @@ def run(
             f"device(s); {resumed}compiled in {meta['compile_s']:.1f} s -> {out}"
         )
         last_ckpt = start_gen
+        history = _read_history(out / HISTORY_FILE, before=start_gen)
         with _deferred_signals() as caught, open(out / "metrics.csv", "a", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=METRIC_FIELDS)
             t_run = time.perf_counter()
@@ -371,11 +405,14 @@ def run(
                 per_gen = wall / n
                 gen_walls.append(per_gen)
                 for j in range(n):
-                    row = {f: np.asarray(getattr(m, f)[j]).item() for f in m._fields}
+                    row = metric_row(m, j)
                     row.update(wall_s=round(per_gen, 4), env_steps_per_s=round(steps_per_gen / per_gen))
                     writer.writerow(row)
+                    if row["best"] > (metrics[-1]["best_ever"] if metrics else -np.inf):
+                        history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
                     metrics.append(row)
                 fh.flush()
+                _write_history(out / HISTORY_FILE, history)
                 gen = int(state.generation)
                 if caught or gen >= cfg.ga.generations or gen - last_ckpt >= every:
                     checkpoint.save(

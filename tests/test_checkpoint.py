@@ -21,7 +21,7 @@ def _rows(m, n0=0):
     n = len(m.generation)
     rows = []
     for j in range(n):
-        row = {f: np.asarray(getattr(m, f)[j]).item() for f in m._fields}
+        row = runner.metric_row(m, j)
         row.update(wall_s=0.125 + j, env_steps_per_s=1000 + n0 + j)
         rows.append(row)
     return rows
