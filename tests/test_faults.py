@@ -1,0 +1,409 @@
+"""Faults: unstable physics contained, checkpoints that survive SIGKILL, and a real
+``python -m quadstep.train`` killed at random moments, resumed, and compared bit for
+bit with an uninterrupted run of the same seed.
+
+Kill moments come from a seeded RNG (reproducible plans); where each one landed
+(startup, mid-loop, final evaluation) is printed with ``pytest -s`` and checked.
+"""
+
+import copy
+import csv
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadstep import ann, checkpoint
+from quadstep._mjx import mjx
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# ----------------------------------------------------------------------------- unstable physics
+
+
+def _unstable_model(world, gain: float = 1.0, timestep: float | None = None):
+    """A copy of the world's model with servo gains (and force limits) scaled, or a timestep set."""
+    m = copy.deepcopy(world.model)
+    m.actuator_gainprm[:, 0] *= gain
+    m.actuator_biasprm[:, 1] *= gain
+    m.actuator_forcerange[:] *= gain
+    if timestep is not None:
+        m.opt.timestep = timestep
+    return m
+
+
+INJECTIONS = [
+    pytest.param({"timestep": 0.2}, id="timestep 0.2 s"),
+    pytest.param({"timestep": 1.0}, id="timestep 1 s"),
+    # MJX compiles the servo gains in as constants: this one costs a second compilation
+    pytest.param({"gain": 1e3}, id="servo gains x1000", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("injection", INJECTIONS)
+def test_an_unstable_episode_stops_at_the_blow_up_and_scores_the_worst(
+    tiny_world, tiny_cfg, tiny_analyser, injection
+):
+    """Per episode (analysis path, same compiled rollout): finite records, frozen from the
+    step the physics blew up, fitness 0 (every stable episode scores > 0)."""
+    genome = ann.prior_mean(tiny_cfg.ann)
+    starts = tiny_analyser.heldout_starts(0)
+    calm = tiny_analyser.evaluate(genome, starts)
+    assert not calm.summary.unstable.any() and (calm.summary.fitness > 0).all()
+
+    wild = copy.copy(tiny_analyser)  # same compiled function, another model
+    wild.mx = mjx.put_model(_unstable_model(tiny_world, **injection))
+    s, t = wild.evaluate(genome, starts)
+    assert s.unstable.all() and not s.fallen.any() and not s.reached.any()
+    np.testing.assert_array_equal(s.fitness, 0.0)
+    for name, x in t._asdict().items():
+        assert np.isfinite(np.asarray(x, float)).all(), name
+    for i in range(len(s.fitness)):
+        active = t.active[i]
+        stop = int(np.argmin(active)) if not active.all() else len(active)
+        assert stop < len(active) and not active[stop:].any(), "the episode must stop and stay stopped"
+        # the blown-up step is discarded: the state is frozen from there on
+        frozen = t.pos[i, stop + 1 :]
+        assert (frozen == frozen[:1]).all()
+        assert np.isfinite(s.final_distance[i])
+
+
+@pytest.mark.parametrize("injection", INJECTIONS)
+def test_unstable_physics_never_reaches_the_strategy_or_the_best_genome(tiny_evolver, tiny_world, injection):
+    """Evolution on a model that blows up for every genome: every episode counted unstable,
+    scored 0, and the strategy state, best genome and metrics stay finite."""
+    ev, _, rep = tiny_evolver
+    cfg = ev.cfg
+    bad = jax.device_put(mjx.put_model(_unstable_model(tiny_world, **injection)), rep)
+    init = ev.init()
+    state, m = ev.block(bad, jax.device_put(init, rep), jnp.int32(cfg.ga.generations))
+    state, m = jax.device_get(state), jax.device_get(m)
+    episodes = cfg.ga.population * cfg.rollout.n_starts
+    np.testing.assert_array_equal(m.unstable, episodes)
+    for f in ("best", "mean", "worst", "best_ever"):
+        np.testing.assert_array_equal(getattr(m, f), 0.0)
+    for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
+        assert np.isfinite(np.asarray(x)).all(), jax.tree_util.keystr(path)
+    np.testing.assert_array_equal(state.strategy.fitness, 0.0)  # told the worst E (-0)
+    # the best is generation 0's first genome (the prior mean): nothing ever beat E = 0
+    np.testing.assert_array_equal(state.best_genome, np.asarray(init.best_genome))
+
+
+def test_non_finite_genomes_are_contained_and_counted(tiny_evolver):
+    """Genomes gone non-finite (a diverged strategy) drive the servos with NaN: those
+    episodes, and only those, are unstable and score 0; the rest evolve normally."""
+    ev, mx, rep = tiny_evolver
+    cfg = ev.cfg
+    init = ev.init()
+    nan_rows = [3, 5]
+    pop = init.strategy.population.at[jnp.array(nan_rows), :7].set(jnp.nan)
+    poisoned = init._replace(strategy=init.strategy.replace(population=pop))
+    state, m = ev.block(mx, jax.device_put(poisoned, rep), jnp.int32(cfg.ga.generations))
+    state, m = jax.device_get(state), jax.device_get(m)
+    assert m.unstable[0] == len(nan_rows) * cfg.rollout.n_starts
+    assert m.worst[0] == 0.0 and m.best[0] > 0
+    for f in m._fields:
+        assert np.isfinite(getattr(m, f)).all(), f
+    assert np.isfinite(state.best_genome).all() and state.best_fitness > 0
+    assert np.isfinite(state.strategy.fitness).all()
+
+
+# ----------------------------------------------------------------------------- atomic writes under SIGKILL
+
+WRITER = r"""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from quadstep import checkpoint
+
+target, atomic = Path(sys.argv[1]), sys.argv[2] == "atomic"
+big = np.arange(3_000_000, dtype=np.float32)  # 12 MB: a write takes a while
+i = 0
+while True:
+    i += 1
+    arrays = {"i": np.int64(i), "x": big + i}
+    if atomic:
+        checkpoint.atomic_write(target, lambda fh: np.savez(fh, **arrays))
+    else:
+        np.savez(target, **arrays)
+"""
+
+
+def _whole(path: Path) -> bool:
+    """The file reads back in full and is self-consistent."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            i, x = int(z["i"]), z["x"]
+        return x.shape == (3_000_000,) and x[0] == i and x[-1] == 2_999_999 + i
+    except Exception:
+        return False
+
+
+def _kill_writer_at_random(tmp_path, mode: str, trials: int, rng: random.Random) -> list[bool]:
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER)
+    whole = []
+    for k in range(trials):
+        target = tmp_path / f"{mode}-{k}.npz"
+        p = subprocess.Popen([sys.executable, str(script), str(target), mode], cwd=ROOT)
+        try:
+            deadline = time.monotonic() + 60
+            while not target.exists() and time.monotonic() < deadline:  # a first file, then kill later
+                time.sleep(0.005)
+            time.sleep(rng.uniform(0.0, 0.4))
+        finally:
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+        whole.append(_whole(target))
+    return whole
+
+
+def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
+    """SIGKILL a process writing 12 MB checkpoints in a loop at random instants: with the
+    atomic writer every file left reads back whole.  The control, np.savez straight to
+    the target, is torn by the same kills: the test can tell."""
+    rng = random.Random(11)
+    atomic = _kill_writer_at_random(tmp_path, "atomic", 8, rng)
+    direct = _kill_writer_at_random(tmp_path, "direct", 8, rng)
+    print(f"\natomic writer: {sum(atomic)}/8 whole after SIGKILL; direct np.savez: {sum(direct)}/8 whole")
+    assert all(atomic)
+    assert not all(direct), "the control never tore: the kills missed the writes"
+    # the temporaries a kill leaves are not checkpoints, and are cleaned up
+    assert all(checkpoint._NAME.match(p.name) is None for p in tmp_path.glob(".*.tmp-*"))
+
+
+# ----------------------------------------------------------------------------- the real CLI, killed and resumed
+
+TINY = [
+    "--population", "8",
+    "--generations", "12",
+    "--set", "ga.generations_per_call=2",
+    "--set", "ga.elites=2",
+    "--set", "rollout.n_starts=2",
+    "--set", "rollout.episode_seconds=1.0",
+    "--set", "success.heldout_starts=4",
+    "--seed", "5",
+    "--no-plots",
+    "--no-video",
+    "--checkpoint-every", "1",
+]  # fmt: skip
+GENERATIONS = 12
+WALL_CLOCK = ("wall_s", "env_steps_per_s")
+"""metrics.csv columns that are timings, excluded from the bit-for-bit comparison."""
+
+
+def _launch(args, cache_dir, log: Path) -> subprocess.Popen:
+    env = dict(os.environ, QUADSTEP_CACHE_DIR=cache_dir, PYTHONUNBUFFERED="1")
+    env.pop("XLA_FLAGS", None)  # the CLI sets its own device count
+    return subprocess.Popen(
+        [sys.executable, "-m", "quadstep.train", *args],
+        cwd=ROOT, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+
+
+def _wait(p: subprocess.Popen, until, timeout: float = 600) -> bool:
+    """Poll until ``until()`` holds (True) or the process exits first (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if until():
+            return True
+        if p.poll() is not None:
+            return bool(until())
+        time.sleep(0.01)
+    raise TimeoutError("the training process took too long")
+
+
+def _newest(out: Path) -> int:
+    found = checkpoint.listing(out)
+    return found[0][0] if found else -1
+
+
+def _written_since(path: Path, since: float) -> bool:
+    return path.is_file() and path.stat().st_mtime >= since
+
+
+def _new_checkpoint(out: Path, since: float) -> int:
+    """The newest checkpoint written since ``since`` (time.time()), or -1."""
+    return max((g for g, p in checkpoint.listing(out) if _written_since(p, since)), default=-1)
+
+
+def _landed(out: Path, since: float) -> str:
+    """Where a process launched at ``since`` is, judged by what it has written."""
+    if _written_since(out / "best.npz", since):
+        return "final evaluation"
+    g = _new_checkpoint(out, since)
+    if g >= 0:
+        return f"loop (its newest checkpoint: generation {g})"
+    return "startup (nothing written yet)"
+
+
+class _Reference:
+    """An uninterrupted run, launched in the background: it shares the two cores with the
+    interrupted one instead of running before it.  ``wait()`` gives its run directory."""
+
+    def __init__(self, out: Path, cache_dir: str):
+        self.out, self.log, self.t0 = out, out.parent / "log.txt", time.monotonic()
+        self.p = _launch([*TINY, "--out", str(out)], cache_dir, self.log)
+        self.lifetime: float | None = None
+
+    def wait(self) -> Path:
+        if self.lifetime is None:
+            self.p.wait(timeout=900)
+            self.lifetime = time.monotonic() - self.t0
+            assert self.p.returncode == 0, self.log.read_text()[-3000:]
+        return self.out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, cache_dir):
+    ref = _Reference(tmp_path_factory.mktemp("reference") / "run", cache_dir)
+    yield ref
+    if ref.p.poll() is None:
+        ref.p.kill()
+        ref.p.wait()
+
+
+LOOP_S = 0.6
+"""Kills in the loop come within this many seconds after the process's first checkpoint
+(12 tiny generations take about a second here)."""
+FINAL_S = 4.0
+"""Kills in the final evaluation come within this many seconds after best.npz (it takes
+10-20 s: compiling the analysis rollout, the held-out episodes)."""
+
+
+def _interrupt_and_resume(tmp_path, cache_dir, plan, seed, lifetime=None):
+    """Run TINY, interrupting it per plan, resuming after each; return (out, trials).
+
+    plan: (signal, phase) pairs; phase "loop" or "final", or "anywhere": a uniform
+    moment of ``lifetime`` s after launch."""
+    rng = random.Random(seed)
+    out = tmp_path / "run"
+    trials = []
+    for k, (sig, phase) in enumerate([*plan, (None, "to the end")]):
+        fresh = not (out / "config.json").is_file()
+        # --resume takes the run's config and seed from RUN_DIR; output options are given again
+        resume = ["--resume", str(out), "--no-plots", "--no-video", "--checkpoint-every", "1"]
+        args = [*TINY, "--out", str(out), "--overwrite"] if fresh else resume
+        log = tmp_path / f"log-{k}.txt"
+        t0, since = time.monotonic(), time.time()
+        before = _newest(out)
+        p = _launch(args, cache_dir, log)
+        landed = "-"
+        if sig is None:
+            p.wait(timeout=600)
+        else:
+            if phase == "anywhere":  # a uniform moment of an uninterrupted run's lifetime
+                time.sleep(rng.uniform(0, lifetime))
+            elif phase == "loop":  # once this process has checkpointed, within the loop's span
+                _wait(p, lambda t=since: _new_checkpoint(out, t) >= 0)
+                time.sleep(rng.uniform(0, LOOP_S / 2 if sig == signal.SIGINT else LOOP_S))
+            elif phase == "final":  # early in the final evaluation
+                _wait(p, lambda t=since: _written_since(out / "best.npz", t))
+                time.sleep(rng.uniform(0, FINAL_S))
+            landed = _landed(out, since) if p.poll() is None else "it had already exited"
+            p.send_signal(sig)
+            p.wait(timeout=600)
+        text = log.read_text()
+        trials.append(
+            {
+                "signal": sig.name if sig else None,
+                "phase": phase,
+                "landed": landed,
+                "resumed_from": before,
+                "newest_after": _newest(out),
+                "rc": p.returncode,
+                "s": round(time.monotonic() - t0, 1),
+                "log": text,
+                "fresh": fresh,
+            }
+        )
+    print(f"\n{len(plan)} interruptions, then run to the end (seed {seed}):")
+    for t in trials:
+        print(
+            f"  {t['signal'] or 'none':7s} {t['phase']:10s} landed: {t['landed']:55s} rc {t['rc']:4d} "
+            f"checkpoint {t['resumed_from']:3d} -> {t['newest_after']:3d} ({t['s']} s)"
+        )
+    return out, trials
+
+
+def _metrics(out: Path) -> list[dict]:
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    return [{k: v for k, v in r.items() if k not in WALL_CLOCK} for r in rows]
+
+
+def _assert_same_run(out: Path, ref: Path):
+    """Bit for bit: metrics.csv (but its wall-clock columns), best.npz, summary.json (but
+    its timings), and the final checkpoint's state."""
+    assert _metrics(out) == _metrics(ref)
+    assert len(_metrics(out)) == GENERATIONS
+    with np.load(out / "best.npz") as a, np.load(ref / "best.npz") as b:
+        assert a.files == b.files
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
+    sa.pop("run"), sb.pop("run")
+    assert sa == sb
+    ca, _ = checkpoint.read(checkpoint.path_for(out, GENERATIONS))
+    cb, _ = checkpoint.read(checkpoint.path_for(ref, GENERATIONS))
+    keep = lambda z: {k: v for k, v in z.items() if not k.endswith(WALL_CLOCK)}  # noqa: E731
+    ca, cb = keep(ca), keep(cb)
+    assert ca.keys() == cb.keys()
+    for k in ca:
+        np.testing.assert_array_equal(ca[k], cb[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory, cache_dir, reference):
+    plan = [
+        (signal.SIGINT, "loop"),
+        (signal.SIGKILL, "loop"),
+        (signal.SIGKILL, "final"),
+    ]
+    return _interrupt_and_resume(tmp_path_factory.mktemp("faults"), cache_dir, plan, seed=2026)
+
+
+def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupted):
+    out, trials = interrupted
+    t = trials[0]
+    assert t["signal"] == "SIGINT" and t["rc"] == 130, t["log"][-2000:]
+    assert f"resume with: python -m quadstep.train --resume {out}" in t["log"]
+    if "interrupted at generation" in t["log"]:  # it landed in the loop: a checkpoint at that generation
+        g = int(t["log"].split("interrupted at generation ")[1].split("/")[0])
+        assert 0 < g <= GENERATIONS and t["newest_after"] == g
+    assert "Traceback" not in t["log"]
+
+
+def test_killed_runs_resume_to_the_uninterrupted_result(interrupted, reference):
+    out, trials = interrupted
+    assert [t["rc"] for t in trials] == [130, -signal.SIGKILL, -signal.SIGKILL, 0], [
+        t["landed"] for t in trials
+    ]
+    # the kills landed where the plan put them: in the loop (or just after it), in the final evaluation
+    assert trials[1]["landed"].startswith("loop") or trials[1]["landed"] == "final evaluation"
+    assert trials[2]["landed"] == "final evaluation"
+    assert "every generation is done" in trials[3]["log"]  # the last resume had nothing left to evolve
+    run = json.loads((out / "run.json").read_text())
+    assert len(run["resumes"]) == 3 and run["finished"]
+    _assert_same_run(out, reference.wait())
+
+
+@pytest.mark.slow
+def test_many_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir, reference):
+    """Eight SIGKILLs, each at a uniform moment of a run's lifetime (startup included)."""
+    plan = [(signal.SIGKILL, "anywhere")] * 8
+    lifetime = reference.lifetime or (reference.wait() and reference.lifetime)
+    out, trials = _interrupt_and_resume(tmp_path, cache_dir, plan, seed=7, lifetime=lifetime)
+    assert trials[-1]["rc"] == 0, trials[-1]["log"][-2000:]
+    assert all(t["rc"] in (-signal.SIGKILL, 0) for t in trials[:-1])
+    _assert_same_run(out, reference.wait())
