@@ -67,6 +67,9 @@ def _unknown(key: str, cfg: Config) -> ConfigError:
     return ConfigError(f"unknown config key {key!r}.{hint} Valid keys: {', '.join(valid)}")
 
 
+_KIND = {int: "an integer", float: "a number", str: "a string"}
+
+
 def _coerce(key: str, value: Any, current: Any) -> Any:
     kind = type(current)
     if isinstance(value, str) and kind is not str:
@@ -80,7 +83,7 @@ def _coerce(key: str, value: Any, current: Any) -> Any:
         try:
             value = json.loads(text)
         except json.JSONDecodeError:
-            raise ConfigError(f"{key}={value!r}: expected a {kind.__name__}") from None
+            raise ConfigError(f"{key}={value!r}: expected {_KIND.get(kind, kind.__name__)}") from None
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
     if kind is bool and not isinstance(value, bool):
@@ -91,7 +94,7 @@ def _coerce(key: str, value: Any, current: Any) -> Any:
         else:
             raise ConfigError(f"{key}={value!r}: expected an integer")
     if not isinstance(value, kind):
-        raise ConfigError(f"{key}={value!r}: expected a {kind.__name__}")
+        raise ConfigError(f"{key}={value!r}: expected {_KIND.get(kind, kind.__name__)}")
     return value
 
 
