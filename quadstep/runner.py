@@ -341,7 +341,8 @@ def run(
     if resume:
         meta = _check_resumable(out, cfg_dict, seed)
         ck = checkpoint.latest(out, fresh, cfg_dict, seed, vers, warn=log)
-        if meta.get("finished") and ck is not None and ck.generation >= cfg.ga.generations:
+        done = ck is not None and ck.generation >= cfg.ga.generations
+        if meta.get("finished") and done and (out / "summary.json").is_file():
             log(f"{out} holds a finished run (generation {ck.generation}); nothing to resume")
             return RunResult(out, json.loads((out / "summary.json").read_text()))
         checkpoint.remove_temporaries(out)
