@@ -343,14 +343,17 @@ def _metrics(out: Path) -> list[dict]:
 
 
 def _assert_same_run(out: Path, ref: Path):
-    """Bit for bit: metrics.csv (but its wall-clock columns), best.npz, summary.json (but
-    its timings), and the final checkpoint's state."""
+    """Bit for bit: metrics.csv (but its wall-clock columns), best.npz, best_history.npz,
+    summary.json (but its timings), and the final checkpoint's state."""
     assert _metrics(out) == _metrics(ref)
     assert len(_metrics(out)) == GENERATIONS
     with np.load(out / "best.npz") as a, np.load(ref / "best.npz") as b:
         assert a.files == b.files
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    with np.load(out / "best_history.npz") as a, np.load(ref / "best_history.npz") as b:
+        for k in b.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"best_history {k}")
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
     sa.pop("run"), sb.pop("run")
     assert sa == sb
