@@ -183,6 +183,24 @@ def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
     assert all(checkpoint._NAME.match(p.name) is None for p in tmp_path.glob(".*.tmp-*"))
 
 
+def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
+    """What Ctrl-C does between blocks: noted, not raised; a second one raises at once;
+    the handlers are restored afterwards.  SIGTERM is treated alike (exit 143)."""
+    from quadstep import runner
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with runner._deferred_signals() as caught:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # Python runs the handler between bytecodes
+        assert caught == [signal.SIGTERM]
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    e = runner.Interrupted(Path("runs/x"), 4, 12, signal.SIGTERM)
+    assert e.exit_code == 143 and "resume with: python -m quadstep.train --resume runs/x" in str(e)
+
+
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
 TINY = [
