@@ -173,7 +173,13 @@ def _metric_arrays(metrics: list[dict], fields: tuple[str, ...]) -> dict[str, np
     out = {}
     for f in fields:
         col = [row[f] for row in metrics]
-        kind = np.int64 if col and all(isinstance(v, int) for v in col) else np.float64
+        # one dtype per column that gives the rows' Python types back (bool, int, float)
+        if col and all(isinstance(v, bool) for v in col):
+            kind = np.bool_
+        elif col and all(isinstance(v, int) for v in col):
+            kind = np.int64
+        else:
+            kind = np.float64
         out[f"metrics.{f}"] = np.asarray(col, kind)
     return out
 
