@@ -79,10 +79,11 @@ class Native:
         self._geom_xmat = b.bind("geom_xmat")
 
         mx = mjx.put_model(world.model)
-        slots = rollout.contact_geoms(mx)
-        self.rules = rollout.EpisodeRules(world, cfg, slots)
-        # only the geoms in some contact slot travel to JAX each step
-        self._cgeoms = np.unique(slots[slots >= 0])
+        self.rules = rollout.EpisodeRules(world, cfg)
+        # only the geoms that can collide travel to JAX each step
+        m = world.model
+        pairs = np.concatenate([m.pair_geom1, m.pair_geom2])
+        self._cgeoms = np.union1d(pairs, np.nonzero((m.geom_contype | m.geom_conaffinity) != 0)[0])
         self._step = jax.jit(jax.vmap(self._make_one(mx), in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
         self._mark = jax.jit(jax.vmap(rollout.EpisodeRules.mark_unstable))
         self._summary = jax.jit(jax.vmap(self.rules.summary))
@@ -102,7 +103,7 @@ class Native:
                 geom_xmat=template.geom_xmat.at[cgeoms].set(gxmat.reshape(-1, 3, 3)),
             )
             contact = mjx.collision(mx, d)._impl.contact
-            touching, foot_step_top = rules.contacts(contact.dist, contact.pos)
+            on_floor, on_step, foot_step_top = rules.contacts(contact.geom, contact.dist, contact.pos)
             ep, r, active = rules.update(ep, obs, foot_xyz, foot_step_top, i)
             new_cpg, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs)
             if not record:
@@ -119,8 +120,8 @@ class Native:
                 reward=r,
                 active=active,
                 foot_pos=foot_xyz,
-                contact_floor=(touching @ rules.on_floor) > 0,
-                contact_step=(touching @ rules.on_step) > 0,
+                contact_floor=on_floor,
+                contact_step=on_step,
             )
             return new_cpg, ep, ctrl, rec
 

@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
 from quadstep import ann, controller, cpg, fitness
 from quadstep import constants as C
@@ -190,33 +189,6 @@ def sane(qpos, qvel, xp=jnp):
     return finite & bounded
 
 
-def contact_geoms(mx) -> np.ndarray:
-    """(ncon, 2) geom ids of each contact slot that ``mjx.collision`` fills, in its order.
-
-    ``mjx.make_data`` leaves the slots' geoms at -1 until a collision pass runs;
-    the ids are fixed by the model, so a jitted pass that returns only them
-    compiles to a constant (XLA drops the geometry).
-    """
-    template = mjx.make_data(mx)
-    return np.asarray(jax.jit(lambda m, d: mjx.collision(m, d)._impl.contact.geom)(mx, template))
-
-
-def _contact_maps(world: World, contact_geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ncon, 4) 0/1 matrices: contact c (geoms ``contact_geom[c]``) is foot f with the floor / the step."""
-    feet = world.foot_geoms
-    floor = world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0]
-    step = world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.STEP_GEOM])[0]
-    on_floor = np.zeros((len(contact_geom), 4), np.float32)
-    on_step = np.zeros((len(contact_geom), 4), np.float32)
-    for c, (g1, g2) in enumerate(contact_geom):
-        for f, fg in enumerate(feet):
-            if fg in (g1, g2):
-                other = g2 if g1 == fg else g1
-                on_floor[c, f] = other == floor
-                on_step[c, f] = other == step
-    return on_floor, on_step
-
-
 class EpisodeRules:
     """The episode's rules as pure functions of what the physics reports.
 
@@ -231,10 +203,11 @@ class EpisodeRules:
     and ``summary`` at the end.
     """
 
-    def __init__(self, world: World, cfg: Config, contact_geom: np.ndarray):
-        """contact_geom (ncon, 2): the geoms of each contact slot (``contact_geoms``)."""
+    def __init__(self, world: World, cfg: Config):
         self.fcfg = cfg.fitness
-        self.on_floor, self.on_step = _contact_maps(world, np.asarray(contact_geom))
+        self.feet = jnp.asarray(world.foot_geoms)
+        self.floor = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0])
+        self.step = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.STEP_GEOM])[0])
         self.foot_sites = world.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)
         self.goal_xy = jnp.asarray(world.goal[:2])
         self.step_x = world.cfg.step_x
@@ -258,14 +231,27 @@ class EpisodeRules:
             foot_on_step=jnp.full(4, -1, jnp.int32),
         )
 
-    def contacts(self, dist: jax.Array, pos: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """From the contact slots' dist (ncon,) (m) and pos (ncon, 3) (m):
-        touching (ncon,) 0/1 float, and foot_step_top (4,) bool, each foot
-        touching the top of the step."""
-        touching = (dist <= 0.0).astype(jnp.float32)
-        top = (pos[:, 2] > self.step_top - 0.25 * self.foot_r).astype(jnp.float32)
-        foot_step_top = (touching * top) @ self.on_step > 0
-        return touching, foot_step_top
+    def contacts(
+        self, geom: jax.Array, dist: jax.Array, pos: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Which feet touch what, from the contact slots the physics filled.
+
+        Args:
+          geom (ncon, 2): each slot's geom ids (read every step: with MJX's
+            ``max_contact_points`` the slots hold the deepest contacts, not fixed pairs).
+          dist (ncon,): signed distance (m), <= 0 touching.  pos (ncon, 3): contact point (m).
+
+        Returns:
+          (on_floor, on_step, on_step_top), each (4,) bool per foot: touching the
+          floor, touching the step, touching the step's top (the contact point
+          within a quarter of the foot's radius of the top's height).
+        """
+        touching = dist <= 0.0
+        top = pos[:, 2] > self.step_top - 0.25 * self.foot_r
+        foot = (geom[:, :1] == self.feet) | (geom[:, 1:] == self.feet)  # (ncon, 4)
+        with_floor = ((geom == self.floor).any(axis=1) & touching)[:, None] & foot
+        with_step = ((geom == self.step).any(axis=1) & touching)[:, None] & foot
+        return with_floor.any(axis=0), with_step.any(axis=0), (with_step & top[:, None]).any(axis=0)
 
     def update(
         self, ep: Episode, obs: controller.Observation, foot_xyz: jax.Array, foot_step_top: jax.Array, i
@@ -344,7 +330,7 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
     steps = n_steps(cfg)
     mx0 = mjx.put_model(world.model)
     template = mjx.make_data(mx0)
-    rules = EpisodeRules(world, cfg, contact_geoms(mx0))
+    rules = EpisodeRules(world, cfg)
 
     def rollout(mx, genome: jax.Array, start: Start):
         params = ann.unflatten(cfg.ann, genome)
@@ -357,7 +343,7 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
             d = c.data
             obs = controller.observe(world, d.sensordata)
             contact = d._impl.contact
-            touching, foot_step_top = rules.contacts(contact.dist, contact.pos)
+            on_floor, on_step, foot_step_top = rules.contacts(contact.geom, contact.dist, contact.pos)
             foot_xyz = d.site_xpos[rules.foot_sites]
             ep, r, active = rules.update(c.episode, obs, foot_xyz, foot_step_top, i)
 
@@ -383,8 +369,8 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
                 reward=r,
                 active=active,
                 foot_pos=foot_xyz,
-                contact_floor=(touching @ rules.on_floor) > 0,
-                contact_step=(touching @ rules.on_step) > 0,
+                contact_floor=on_floor,
+                contact_step=on_step,
                 qpos=d.qpos,
             )
             return new, rec
