@@ -31,12 +31,8 @@ def train(args, cache_dir, **kw):
     )  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, cache_dir):
-    out = tmp_path_factory.mktemp("run") / "r"
-    p = train([*TINY, "--seed", "3", "--out", str(out)], cache_dir)
-    assert p.returncode == 0, p.stderr
-    return out, p
+# tiny_run: the session's tiny run (tests/conftest.py: these TINY settings, seed 3, a small video),
+# trained once for every test file that reads a run directory
 
 
 def test_writes_every_artifact(tiny_run):
