@@ -34,6 +34,13 @@ class WorldConfig:
       timestep: physics step (s); the controller runs every step.
       iterations, ls_iterations: constraint solver iterations (MJX speed; see
         docs/performance.md for what lower values cost).
+      solver: the constraint solver, "newton" (MuJoCo's default) or "cg"
+        (conjugate gradient: no Hessian to factor, cheaper per iteration in MJX).
+      max_contacts: MJX keeps only this many contact slots, the deepest ones
+        (its ``max_contact_points``; 0: one per contact pair).  The four feet
+        touch at most four surfaces at once except on the step's edge, so 4 drops
+        nothing in a walk.  Native MuJoCo ignores it (it only ever builds the
+        contacts that touch).
       joint_limits: keep the joint range constraints (the servo targets are
         already clipped to the ranges, so they bind only under large loads).
     """
@@ -49,6 +56,8 @@ class WorldConfig:
     timestep: float = 0.01
     iterations: int = 1
     ls_iterations: int = 4
+    solver: str = "newton"
+    max_contacts: int = 0
     joint_limits: bool = True
 
 
@@ -157,6 +166,10 @@ def check(cfg: WorldConfig) -> None:
         raise WorldError("world.timestep and world.goal_radius must be > 0")
     if cfg.iterations < 1 or cfg.ls_iterations < 1:
         raise WorldError("world.iterations and world.ls_iterations must be >= 1")
+    if cfg.solver not in ("newton", "cg"):
+        raise WorldError(f"world.solver={cfg.solver!r}: choose 'newton' or 'cg'")
+    if cfg.max_contacts < 0:
+        raise WorldError(f"world.max_contacts={cfg.max_contacts} must be >= 0 (0: one per contact pair)")
 
 
 def load(cfg: WorldConfig | None = None) -> World:
@@ -182,6 +195,10 @@ def load(cfg: WorldConfig | None = None) -> World:
     spec.option.timestep = cfg.timestep
     spec.option.iterations = cfg.iterations
     spec.option.ls_iterations = cfg.ls_iterations
+    solvers = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
+    spec.option.solver = solvers[cfg.solver]
+    if cfg.max_contacts:
+        spec.add_numeric(name="max_contact_points", data=[float(cfg.max_contacts)])
     if not cfg.joint_limits:
         for j in spec.joints:
             if j.type == mujoco.mjtJoint.mjJNT_HINGE:
