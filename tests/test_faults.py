@@ -203,22 +203,35 @@ def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
 
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
-TINY = [
-    "--population", "8",
-    "--generations", "12",
-    "--set", "ga.generations_per_call=2",
-    "--set", "ga.elites=2",
-    "--set", "rollout.n_starts=2",
-    "--set", "rollout.episode_seconds=1.0",
-    "--set", "success.heldout_starts=4",
-    "--seed", "5",
-    "--no-plots",
-    "--no-video",
-    "--checkpoint-every", "1",
-]  # fmt: skip
-GENERATIONS = 12
+
+def tiny(generations: int) -> list[str]:
+    """The CLI arguments of a tiny run (tiny_cfg's shapes, so compiled once per session)."""
+    return [
+        "--population", "8",
+        "--generations", str(generations),
+        "--set", "ga.generations_per_call=2",
+        "--set", "ga.elites=2",
+        "--set", "rollout.n_starts=2",
+        "--set", "rollout.episode_seconds=1.0",
+        "--set", "success.heldout_starts=4",
+        "--seed", "5",
+        *OPTIONS,
+    ]  # fmt: skip
+
+
+OPTIONS = ["--no-plots", "--no-video", "--checkpoint-every", "1"]
+"""Run options (not config): --resume is given them again."""
 WALL_CLOCK = ("wall_s", "env_steps_per_s")
 """metrics.csv columns that are timings, excluded from the bit-for-bit comparison."""
+LOOP_S = 0.6
+"""Kills in the loop come within this many seconds after the process's first checkpoint
+(a tiny block of 2 generations takes about 0.1-0.2 s here)."""
+FINAL_S = 4.0
+"""Kills in the final evaluation come within this many seconds after best.npz (it takes
+10-20 s: compiling the analysis rollout, the held-out episodes)."""
+STARTUP_S = 20.0
+"""Kills at start-up come within this many seconds of the launch (importing jax and MJX,
+reading the checkpoint, tracing and compiling the block: 15-30 s here)."""
 
 
 def _launch(args, cache_dir, log: Path) -> subprocess.Popen:
@@ -240,6 +253,13 @@ def _wait(p: subprocess.Popen, until, timeout: float = 600) -> bool:
             return bool(until())
         time.sleep(0.01)
     raise TimeoutError("the training process took too long")
+
+
+def _sleep(p: subprocess.Popen, seconds: float) -> None:
+    """Sleep, but no longer than the process lives."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and p.poll() is None:
+        time.sleep(min(0.01, max(end - time.monotonic(), 0)))
 
 
 def _newest(out: Path) -> int:
@@ -270,49 +290,40 @@ class _Reference:
     """An uninterrupted run, launched in the background: it shares the two cores with the
     interrupted one instead of running before it.  ``wait()`` gives its run directory."""
 
-    def __init__(self, out: Path, cache_dir: str):
-        self.out, self.log, self.t0 = out, out.parent / "log.txt", time.monotonic()
-        self.p = _launch([*TINY, "--out", str(out)], cache_dir, self.log)
-        self.lifetime: float | None = None
+    def __init__(self, out: Path, cache_dir: str, generations: int):
+        self.out, self.log = out, out.parent / f"{out.name}-log.txt"
+        self.p = _launch([*tiny(generations), "--out", str(out)], cache_dir, self.log)
 
     def wait(self) -> Path:
-        if self.lifetime is None:
-            self.p.wait(timeout=900)
-            self.lifetime = time.monotonic() - self.t0
-            assert self.p.returncode == 0, self.log.read_text()[-3000:]
+        self.p.wait(timeout=900)
+        assert self.p.returncode == 0, self.log.read_text()[-3000:]
         return self.out
 
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory, cache_dir):
-    ref = _Reference(tmp_path_factory.mktemp("reference") / "run", cache_dir)
-    yield ref
-    if ref.p.poll() is None:
-        ref.p.kill()
-        ref.p.wait()
+    def close(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
 
 
-LOOP_S = 0.6
-"""Kills in the loop come within this many seconds after the process's first checkpoint
-(12 tiny generations take about a second here)."""
-FINAL_S = 4.0
-"""Kills in the final evaluation come within this many seconds after best.npz (it takes
-10-20 s: compiling the analysis rollout, the held-out episodes)."""
+def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
+    """Run a tiny run, interrupting it per plan and resuming after each, until it ends.
 
-
-def _interrupt_and_resume(tmp_path, cache_dir, plan, seed, lifetime=None):
-    """Run TINY, interrupting it per plan, resuming after each; return (out, trials).
-
-    plan: (signal, phase) pairs; phase "loop" or "final", or "anywhere": a uniform
-    moment of ``lifetime`` s after launch."""
+    plan: (signal, phase) pairs; phase "startup" (a moment of the first STARTUP_S s),
+    "loop" (after the process's first checkpoint) or "final" (after best.npz).
+    Stops early once a process ends by itself (finished, or an error).  Returns (out, trials)."""
     rng = random.Random(seed)
     out = tmp_path / "run"
     trials = []
     for k, (sig, phase) in enumerate([*plan, (None, "to the end")]):
+        if trials and trials[-1]["rc"] not in (-signal.SIGKILL, 128 + signal.SIGINT):
+            break  # finished (0) or refused (2): nothing left to interrupt
         fresh = not (out / "config.json").is_file()
-        # --resume takes the run's config and seed from RUN_DIR; output options are given again
-        resume = ["--resume", str(out), "--no-plots", "--no-video", "--checkpoint-every", "1"]
-        args = [*TINY, "--out", str(out), "--overwrite"] if fresh else resume
+        # --resume takes the run's config and seed from RUN_DIR; run options are given again
+        args = (
+            [*tiny(generations), "--out", str(out), "--overwrite"]
+            if fresh
+            else ["--resume", str(out), *OPTIONS]
+        )
         log = tmp_path / f"log-{k}.txt"
         t0, since = time.monotonic(), time.time()
         before = _newest(out)
@@ -321,18 +332,17 @@ def _interrupt_and_resume(tmp_path, cache_dir, plan, seed, lifetime=None):
         if sig is None:
             p.wait(timeout=600)
         else:
-            if phase == "anywhere":  # a uniform moment of an uninterrupted run's lifetime
-                time.sleep(rng.uniform(0, lifetime))
+            if phase == "startup":
+                _sleep(p, rng.uniform(0, STARTUP_S))
             elif phase == "loop":  # once this process has checkpointed, within the loop's span
                 _wait(p, lambda t=since: _new_checkpoint(out, t) >= 0)
-                time.sleep(rng.uniform(0, LOOP_S / 2 if sig == signal.SIGINT else LOOP_S))
+                _sleep(p, rng.uniform(0, LOOP_S / 2 if sig == signal.SIGINT else LOOP_S))
             elif phase == "final":  # early in the final evaluation
                 _wait(p, lambda t=since: _written_since(out / "best.npz", t))
-                time.sleep(rng.uniform(0, FINAL_S))
+                _sleep(p, rng.uniform(0, FINAL_S))
             landed = _landed(out, since) if p.poll() is None else "it had already exited"
             p.send_signal(sig)
             p.wait(timeout=600)
-        text = log.read_text()
         trials.append(
             {
                 "signal": sig.name if sig else None,
@@ -342,14 +352,15 @@ def _interrupt_and_resume(tmp_path, cache_dir, plan, seed, lifetime=None):
                 "newest_after": _newest(out),
                 "rc": p.returncode,
                 "s": round(time.monotonic() - t0, 1),
-                "log": text,
-                "fresh": fresh,
+                "log": log.read_text(),
             }
         )
-    print(f"\n{len(plan)} interruptions, then run to the end (seed {seed}):")
+    print(
+        f"\n{len(plan)} interruptions planned, then run to the end ({generations} generations, seed {seed}):"
+    )
     for t in trials:
         print(
-            f"  {t['signal'] or 'none':7s} {t['phase']:10s} landed: {t['landed']:55s} rc {t['rc']:4d} "
+            f"  {t['signal'] or 'none':7s} {t['phase']:10s} landed: {t['landed']:45s} rc {t['rc']:4d} "
             f"checkpoint {t['resumed_from']:3d} -> {t['newest_after']:3d} ({t['s']} s)"
         )
     return out, trials
@@ -360,23 +371,21 @@ def _metrics(out: Path) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in WALL_CLOCK} for r in rows]
 
 
-def _assert_same_run(out: Path, ref: Path):
+def _assert_same_run(out: Path, ref: Path, generations: int):
     """Bit for bit: metrics.csv (but its wall-clock columns), best.npz, best_history.npz,
     summary.json (but its timings), and the final checkpoint's state."""
     assert _metrics(out) == _metrics(ref)
-    assert len(_metrics(out)) == GENERATIONS
-    with np.load(out / "best.npz") as a, np.load(ref / "best.npz") as b:
-        assert a.files == b.files
-        for k in a.files:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    with np.load(out / "best_history.npz") as a, np.load(ref / "best_history.npz") as b:
-        for k in b.files:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=f"best_history {k}")
+    assert len(_metrics(out)) == generations
+    for name in ("best.npz", "best_history.npz"):
+        with np.load(out / name) as a, np.load(ref / name) as b:
+            assert a.files == b.files
+            for k in a.files:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
     sa.pop("run"), sb.pop("run")
     assert sa == sb
-    ca, _ = checkpoint.read(checkpoint.path_for(out, GENERATIONS))
-    cb, _ = checkpoint.read(checkpoint.path_for(ref, GENERATIONS))
+    ca, _ = checkpoint.read(checkpoint.path_for(out, generations))
+    cb, _ = checkpoint.read(checkpoint.path_for(ref, generations))
     keep = lambda z: {k: v for k, v in z.items() if not k.endswith(WALL_CLOCK)}  # noqa: E731
     ca, cb = keep(ca), keep(cb)
     assert ca.keys() == cb.keys()
@@ -384,18 +393,25 @@ def _assert_same_run(out: Path, ref: Path):
         np.testing.assert_array_equal(ca[k], cb[k], err_msg=k)
 
 
+GENERATIONS = 12
+
+
 @pytest.fixture(scope="module")
-def interrupted(tmp_path_factory, cache_dir, reference):
-    plan = [
-        (signal.SIGINT, "loop"),
-        (signal.SIGKILL, "loop"),
-        (signal.SIGKILL, "final"),
-    ]
-    return _interrupt_and_resume(tmp_path_factory.mktemp("faults"), cache_dir, plan, seed=2026)
+def interrupted(tmp_path_factory, cache_dir):
+    """SIGINT in the loop, SIGKILL in the loop, SIGKILL in the final evaluation, resumed
+    after each; and the uninterrupted run beside it: (out, trials, reference)."""
+    tmp = tmp_path_factory.mktemp("faults")
+    ref = _Reference(tmp / "reference", cache_dir, GENERATIONS)
+    try:
+        plan = [(signal.SIGINT, "loop"), (signal.SIGKILL, "loop"), (signal.SIGKILL, "final")]
+        out, trials = _interrupt_and_resume(tmp, cache_dir, GENERATIONS, plan, seed=2026)
+        yield out, trials, ref
+    finally:
+        ref.close()
 
 
 def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupted):
-    out, trials = interrupted
+    out, trials, _ = interrupted
     t = trials[0]
     assert t["signal"] == "SIGINT" and t["rc"] == 130, t["log"][-2000:]
     assert f"resume with: python -m quadstep.train --resume {out}" in t["log"]
@@ -405,8 +421,8 @@ def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupte
     assert "Traceback" not in t["log"]
 
 
-def test_killed_runs_resume_to_the_uninterrupted_result(interrupted, reference):
-    out, trials = interrupted
+def test_killed_runs_resume_to_the_uninterrupted_result(interrupted):
+    out, trials, ref = interrupted
     assert [t["rc"] for t in trials] == [130, -signal.SIGKILL, -signal.SIGKILL, 0], [
         t["landed"] for t in trials
     ]
@@ -416,15 +432,23 @@ def test_killed_runs_resume_to_the_uninterrupted_result(interrupted, reference):
     assert "every generation is done" in trials[3]["log"]  # the last resume had nothing left to evolve
     run = json.loads((out / "run.json").read_text())
     assert len(run["resumes"]) == 3 and run["finished"]
-    _assert_same_run(out, reference.wait())
+    _assert_same_run(out, ref.wait(), GENERATIONS)
 
 
 @pytest.mark.slow
-def test_many_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir, reference):
-    """Eight SIGKILLs, each at a uniform moment of a run's lifetime (startup included)."""
-    plan = [(signal.SIGKILL, "anywhere")] * 8
-    lifetime = reference.lifetime or (reference.wait() and reference.lifetime)
-    out, trials = _interrupt_and_resume(tmp_path, cache_dir, plan, seed=7, lifetime=lifetime)
-    assert trials[-1]["rc"] == 0, trials[-1]["log"][-2000:]
-    assert all(t["rc"] in (-signal.SIGKILL, 0) for t in trials[:-1])
-    _assert_same_run(out, reference.wait())
+def test_many_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir):
+    """Eight SIGKILLs at seeded random moments of a 30-generation run: seven at start-up
+    or in the loop (drawn at random), the last in the final evaluation."""
+    generations = 30
+    ref = _Reference(tmp_path / "reference", cache_dir, generations)
+    try:
+        rng = random.Random(7)
+        plan = [(signal.SIGKILL, rng.choice(["startup", "loop", "loop"])) for _ in range(7)]
+        plan.append((signal.SIGKILL, "final"))
+        out, trials = _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed=7)
+        assert trials[-1]["rc"] == 0, trials[-1]["log"][-2000:]
+        assert all(t["rc"] in (-signal.SIGKILL, 0) for t in trials[:-1])
+        assert sum(t["rc"] == -signal.SIGKILL for t in trials) >= 6
+        _assert_same_run(out, ref.wait(), generations)
+    finally:
+        ref.close()
