@@ -36,6 +36,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
 
 from quadstep import devices
 
@@ -87,6 +91,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quick", action="store_true", help="a small smoke run: population 32, 1 s, 2 repeats")
     p.add_argument("--json", dest="json_path", default=None, metavar="FILE", help="also write the results")
+    p.add_argument(
+        "--tuning",
+        action="store_true",
+        help="instead: compare MJX settings (line search, joint limits, timestep, ...) for speed and quality",
+    )
+    p.add_argument(
+        "--genome", default=None, help="--tuning: judge the gait of this best.npz (default: prior mean)"
+    )
+    p.add_argument("--tuning-starts", type=int, default=8, help="--tuning: held-out starts per setting")
+    p.add_argument(
+        "--tuning-episode", type=float, default=15.0, help="--tuning: episode length (s) of the quality runs"
+    )
+    p.add_argument(
+        "--tuning-settings",
+        default="",
+        help="--tuning: comma-separated indices into the settings (default: all)",
+    )
     p.add_argument("--compile-probe", action="store_true", help=argparse.SUPPRESS)
     return p
 
@@ -131,8 +152,6 @@ def resolve(args):
 
 
 def _median(xs):
-    import numpy as np
-
     return float(np.median(np.asarray(xs)))
 
 
@@ -189,7 +208,6 @@ class MJXGeneration:
 
     def __init__(self, world, cfg, n_devices: int | None):
         import jax
-        import numpy as np
 
         from quadstep import evolve
         from quadstep._mjx import mjx
@@ -224,78 +242,107 @@ class MJXGeneration:
         return time.perf_counter() - t
 
 
-def time_mjx(world, cfg, repeats: int, n_devices: int | None) -> dict:
+class Timed(NamedTuple):
+    """Something to time: ``call()`` runs it once and returns extra figures (or {}).
+
+    steps: env-steps per call.  info: figures known before timing (compile s, memory).
+    """
+
+    name: str
+    call: Callable[[], dict]
+    steps: int
+    info: dict
+
+
+def measure(items: list[Timed], repeats: int) -> list[dict]:
+    """Warm each item up once, then time them round-robin ``repeats`` times (so
+    that a change in the machine's load hits all alike); a row per item with
+    the medians."""
+    for it in items:
+        it.call()
+    walls: dict[str, list[float]] = {it.name: [] for it in items}
+    cpus: dict[str, list[float]] = {it.name: [] for it in items}
+    extras: dict[str, list[dict]] = {it.name: [] for it in items}
+    for _ in range(repeats):
+        for it in items:
+            t, c = time.perf_counter(), time.process_time()
+            extra = it.call()
+            walls[it.name].append(time.perf_counter() - t)
+            cpus[it.name].append(time.process_time() - c)
+            extras[it.name].append(extra)
+    rows = []
+    for it in items:
+        s = _median(walls[it.name])
+        row = {"engine": it.name, **it.info, "s_per_generation": s, "env_steps_per_s": it.steps / s}
+        # CPU seconds of all this process's threads: less sensitive to other jobs on a shared machine
+        cpu = _median(cpus[it.name])
+        row.update(cpu_s_per_generation=cpu, env_steps_per_cpu_s=it.steps / cpu if cpu > 0 else None)
+        row["walls_s"] = walls[it.name]
+        for key in extras[it.name][0]:
+            row[key] = _median([e[key] for e in extras[it.name]])
+        rows.append(row)
+    return rows
+
+
+def prepare_mjx(world, cfg, n_devices: int | None) -> Timed:
+    import jax
+
     from quadstep import rollout
 
     gen = MJXGeneration(world, cfg, n_devices)
-    gen()  # warm-up
-    walls = [gen() for _ in range(repeats)]
-    s = _median(walls)
-    steps = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
-    row = {
-        "engine": "mjx",
-        "devices": gen.n_devices,
-        "s_per_generation": s,
-        "env_steps_per_s": steps / s,
-        "trace_s": gen.trace_s,
-        "compile_s": gen.compile_s,
-        **gen.memory,
-    }
+
+    def call():
+        gen()
+        return {}
+
+    info = {"devices": gen.n_devices, "trace_s": gen.trace_s, "compile_s": gen.compile_s, **gen.memory}
     peak = _device_peak()
     if peak:
-        row["device_peak_bytes"] = peak
-    return row
+        info["device_peak_bytes"] = peak
+    del jax
+    steps = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
+    return Timed("mjx", call, steps, info)
 
 
-def time_native(world, cfg, repeats: int, nthread: int) -> dict:
+def _population(world, cfg):
+    """One genome and one start per episode (population x starts), as make_evaluate lays them out."""
     import jax
+    import jax.numpy as jnp
 
-    from quadstep import ann, native, rollout
+    from quadstep import ann, rollout
 
     p, k = cfg.ga.population, cfg.rollout.n_starts
     genomes = ann.sample(cfg.ann, jax.random.key(0), p)
     starts = rollout.sample_starts(world, cfg, jax.random.key(1), k)
-    flat_g = jax.numpy.repeat(genomes, k, axis=0)
-    flat_s = jax.tree.map(lambda x: jax.numpy.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
-    t0 = time.perf_counter()
-    nat = native.Native(world, cfg, p * k, nthread=nthread)
-    nat.run(flat_g, flat_s)  # warm-up, compiles the controller step
-    warm = time.perf_counter() - t0
-    walls, parts = [], []
-    for _ in range(repeats):
-        t = time.perf_counter()
+    flat_g = jnp.repeat(genomes, k, axis=0)
+    flat_s = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
+    return flat_g, flat_s
+
+
+def prepare_native(world, cfg, nthread: int) -> Timed:
+    from quadstep import native, rollout
+
+    flat_g, flat_s = _population(world, cfg)
+    nat = native.Native(world, cfg, len(flat_g), nthread=nthread)
+
+    def call():
         nat.run(flat_g, flat_s)
-        walls.append(time.perf_counter() - t)
-        parts.append(dict(nat.timing))
-    s = _median(walls)
-    steps = p * k * rollout.n_steps(cfg)
-    row = {
-        "engine": "native",
-        "threads": nat.batch.nthread,
-        "s_per_generation": s,
-        "env_steps_per_s": steps / s,
-        "first_call_s": warm,
-    }
-    for key in parts[0]:
-        row[f"{key}_s"] = _median([q[key] for q in parts])
-    return row
+        return {f"{k}_s": v for k, v in nat.timing.items()}
+
+    steps = len(flat_g) * rollout.n_steps(cfg)
+    return Timed("native", call, steps, {"threads": nat.batch.nthread})
 
 
-def profile_physics(world, cfg, repeats: int, n_devices: int | None, nthread: int) -> list[dict]:
+def prepare_physics(world, cfg, n_devices: int | None, nthread: int) -> list[Timed]:
     """Physics alone, constant servo targets: MJX (vmapped scan of mjx.step) and native (Batch.step)."""
     import jax
-    import jax.numpy as jnp
     import mujoco.batch
-    import numpy as np
 
     from quadstep import rollout
     from quadstep._mjx import mjx
 
-    n = cfg.ga.population * cfg.rollout.n_starts
-    steps = rollout.n_steps(cfg)
-    starts = rollout.sample_starts(world, cfg, jax.random.key(1), n)
-    rows = []
-
+    _, starts = _population(world, cfg)
+    n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
     batch, rep = devices.batch_shardings(n_devices)
     mx = mjx.put_model(world.model)
     template = mjx.make_data(mx)
@@ -306,43 +353,39 @@ def profile_physics(world, cfg, repeats: int, n_devices: int | None, nthread: in
 
         return jax.lax.scan(body, template.replace(qpos=qpos), None, length=steps)[0].qpos
 
-    f = jax.jit(jax.vmap(one, in_axes=(None, 0)))
     qpos = starts.qpos.astype(template.qpos.dtype)
     if batch is not None:
         qpos, mx = jax.device_put(qpos, batch), jax.device_put(mx, rep)
     t = time.perf_counter()
-    compiled = f.lower(mx, qpos).compile()
+    compiled = jax.jit(jax.vmap(one, in_axes=(None, 0))).lower(mx, qpos).compile()
     compile_s = time.perf_counter() - t
 
-    def call():
-        t = time.perf_counter()
+    def call_mjx():
         jax.block_until_ready(compiled(mx, qpos))
-        return time.perf_counter() - t
-
-    call()
-    s = _median([call() for _ in range(repeats)])
-    rows.append(
-        {"engine": "mjx physics only", "s_per_generation": s, "env_steps_per_s": n * steps / s}
-        | {"compile_s": compile_s}
-    )
+        return {}
 
     b = mujoco.batch.Batch(world.model, n, nthread=nthread)
     q = b.bind("qpos")
     q0 = np.asarray(starts.qpos, np.float64)
 
-    def call_native():
+    def call_native():  # a call per step, as in the closed loop
         b.reset()
         q[:] = q0
-        t = time.perf_counter()
         for _ in range(steps):
             b.step()
-        return time.perf_counter() - t
+        return {}
 
-    call_native()
-    s = _median([call_native() for _ in range(repeats)])
-    rows.append({"engine": "native physics only", "s_per_generation": s, "env_steps_per_s": n * steps / s})
-    del jnp
-    return rows
+    def call_native_nstep():  # the whole episode in one call: the C engine's ceiling
+        b.reset()
+        q[:] = q0
+        b.step(nstep=steps)
+        return {}
+
+    return [
+        Timed("mjx physics only", call_mjx, n * steps, {"compile_s": compile_s}),
+        Timed("native physics only", call_native, n * steps, {"threads": b.nthread}),
+        Timed("native physics only, one call", call_native_nstep, n * steps, {"threads": b.nthread}),
+    ]
 
 
 def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int) -> dict:
@@ -394,6 +437,196 @@ def compile_probe(args) -> int:
     return 0
 
 
+TUNING = (
+    ("as configured", ()),
+    ("no joint limits", ("world.joint_limits=false",)),
+    ("line search 1", ("world.ls_iterations=1",)),
+    ("4 contact slots", ("world.max_contacts=4",)),
+    ("CG solver", ("world.solver=cg",)),
+    (
+        "all four (no limits, ls 1, 4 slots, CG)",
+        ("world.joint_limits=false", "world.ls_iterations=1", "world.max_contacts=4", "world.solver=cg"),
+    ),
+    ("converged solver (4 / 8)", ("world.iterations=4", "world.ls_iterations=8")),
+    ("timestep 0.02 s", ("world.timestep=0.02",)),
+)
+"""The settings ``--tuning`` compares, each applied on top of the configured one."""
+
+
+def _penetration(world, traj) -> np.ndarray:
+    """Deepest foot penetration (m) into the floor or the step's top per episode, while active.
+
+    From the recorded foot centres: the surface under a foot is the step's top
+    over the platform and the floor elsewhere (a foot against the step's front
+    face is not counted).  traj fields (K, T, ...)."""
+    w = world.cfg
+    r = float(world.model.geom_size[world.foot_geoms[0], 0])
+    x, y, z = (traj.foot_pos[..., i] for i in range(3))
+    on_step = (x >= w.step_x) & (x <= w.step_x + w.step_depth) & (np.abs(y) <= w.step_width / 2)
+    surface = np.where(on_step, world.step_height, 0.0)
+    pen = np.maximum(0.0, surface + r - z) * traj.active[..., None]
+    return pen.max(axis=(1, 2))
+
+
+def _overshoot_deg(world, traj) -> np.ndarray:
+    """Largest excursion of a joint past its range (deg) per episode, while active."""
+    m = world.model
+    hinge = m.jnt_type == 3  # mjJNT_HINGE, in qpos order after the free joint
+    lo, hi = m.jnt_range[hinge].T
+    q = traj.qpos_joints
+    past = np.maximum(q - hi, lo - q) * traj.active[..., None]
+    return np.degrees(np.maximum(past, 0.0).max(axis=(1, 2)))
+
+
+def _solver_error(world, traj, steps: int) -> float:
+    """Torso error (m) of the engine's physics against a converged native solve.
+
+    The recorded servo targets are replayed open loop in native MuJoCo with 50
+    solver and 50 line-search iterations at the same timestep, from the same
+    starts; the error is the median over episodes of the largest torso
+    distance over the first ``steps`` steps."""
+    import mujoco
+    import mujoco.batch
+
+    m = _copy_model(world.model)
+    m.opt.iterations, m.opt.ls_iterations = 50, 50
+    k = traj.qpos.shape[0]
+    b = mujoco.batch.Batch(m, k, nthread=0)
+    b.bind("qpos")[:] = traj.qpos[:, 0]
+    ctrl = np.asarray(traj.ctrl[:, :steps], np.float64)
+    out = b.rollout(steps, control=ctrl, control_spec=int(mujoco.mjtState.mjSTATE_CTRL), record=("qpos",))
+    ref = out["qpos"][:, :, :3]  # state after each step: traj.qpos[:, 1:]
+    got = traj.qpos[:, 1 : steps + 1, :3]
+    n = min(ref.shape[1], got.shape[1])
+    return float(np.median(np.linalg.norm(ref[:, :n] - got[:, :n], axis=-1).max(axis=1)))
+
+
+def _copy_model(model):
+    import copy
+
+    return copy.deepcopy(model)
+
+
+def _energy_drift(world, seconds: float = 2.0) -> float:
+    """Relative change of total energy in passive free flight (native, no actuation,
+    damping, gravity or constraints, a random spin): the integrator's drift at this timestep."""
+    import mujoco
+
+    m = _copy_model(world.model)
+    m.dof_damping[:] = 0.0
+    # no constraints (joint limits would dissipate), no actuation, no gravity: energy must stay
+    off = mujoco.mjtDisableBit
+    m.opt.disableflags |= int(off.mjDSBL_ACTUATION) | int(off.mjDSBL_CONSTRAINT) | int(off.mjDSBL_GRAVITY)
+    m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+    m.opt.gravity[:] = 0.0
+    d = mujoco.MjData(m)
+    d.qpos[2] = 5.0
+    rng = np.random.default_rng(0)
+    d.qvel[:] = rng.uniform(-1, 1, m.nv) * 2.0
+    mujoco.mj_forward(m, d)
+    e0 = float(d.energy.sum())
+    for _ in range(round(seconds / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+    mujoco.mj_forward(m, d)
+    return abs(float(d.energy.sum()) - e0) / abs(e0)
+
+
+def tuning(args, log=print) -> dict:
+    """``--tuning``: every setting of ``TUNING``: speed (MJX and native, side by side) and quality."""
+    import jax
+
+    from quadstep import analysis, native, rollout, success
+    from quadstep import config as config_mod
+    from quadstep import world as world_mod
+
+    base, _, _ = resolve(args)
+    genome, source = _genome(args, base)
+    n_dev = args.devices or None
+    nthread = args.nthread or devices.cpu_count()
+    k = args.tuning_starts
+    pick = [int(x) for x in _floats(args.tuning_settings, "--tuning-settings")] or range(len(TUNING))
+    if any(not 0 <= i < len(TUNING) for i in pick):
+        raise BenchError(f"--tuning-settings={args.tuning_settings}: indices go from 0 to {len(TUNING) - 1}")
+    settings = [TUNING[i] for i in pick]
+    log(f"tuning: {len(settings)} settings; quality from {k} held-out starts of {source}\n")
+    items, quality = [], []
+    for label, ov in settings:
+        cfg = config_mod.override(base, list(ov))
+        world = world_mod.load(cfg.world)
+        items.append(prepare_mjx(world, cfg, n_dev)._replace(name=f"mjx|{label}"))
+        items.append(prepare_native(world, cfg, nthread)._replace(name=f"native|{label}"))
+        qcfg = config_mod.replace(cfg, {"rollout.episode_seconds": args.tuning_episode})
+        starts = rollout.sample_starts(world, qcfg, jax.random.key(12345), k)
+        ev_m = analysis.Analyser(world, qcfg, n=k).evaluate(genome, starts)
+        ev_n = native.evaluate(world, qcfg, genome, starts, nthread=nthread, record=True)
+        t = ev_m.trajectory
+        q = {
+            "setting": label,
+            "overrides": list(ov),
+            "penetration_mm": 1e3 * float(np.median(_penetration(world, t))),
+            "native_penetration_mm": 1e3 * float(np.median(_penetration(world, ev_n.trajectory))),
+            "overshoot_deg": float(np.max(_overshoot_deg(world, t))),
+            "solver_error_mm": 1e3 * _solver_error(world, t, min(100, t.qpos.shape[1] - 1)),
+            "energy_drift": _energy_drift(world),
+            "mjx_unstable": int(ev_m.summary.unstable.sum()),
+            "mjx_fitness": float(ev_m.summary.fitness.mean()),
+            "native_fitness": float(ev_n.summary.fitness.mean()),
+            "mjx_success": float(success.episode_success(ev_m.summary).mean()),
+            "native_success": float(success.episode_success(ev_n.summary).mean()),
+            "native_unstable": int(ev_n.summary.unstable.sum()),
+        }
+        quality.append(q)
+        log(f"  prepared {label}")
+    rows = measure(items, args.repeats)
+    by = {r["engine"]: r for r in rows}
+    head = (
+        f"{'setting':<42} {'MJX k/s':>8} {'native':>7} {'ratio':>6} {'pen mm mjx/nat':>15} {'past range':>10} "
+        f"{'solver err':>10} {'E drift':>8} {'E mjx/nat':>11} {'success mjx/nat':>15}"
+    )
+    log("\n" + head)
+    for q in quality:
+        mj, nt = by[f"mjx|{q['setting']}"], by[f"native|{q['setting']}"]
+        q.update(
+            mjx_env_steps_per_s=mj["env_steps_per_s"],
+            native_env_steps_per_s=nt["env_steps_per_s"],
+            mjx_env_steps_per_cpu_s=mj["env_steps_per_cpu_s"],
+            native_env_steps_per_cpu_s=nt["env_steps_per_cpu_s"],
+            mjx_over_native=mj["env_steps_per_s"] / nt["env_steps_per_s"],
+            mjx_compile_s=mj["compile_s"],
+        )
+        pen = f"{q['penetration_mm']:.1f}/{q['native_penetration_mm']:.1f}"
+        fit = f"{q['mjx_fitness']:.0f}/{q['native_fitness']:.0f}"
+        ok = f"{q['mjx_success']:.2f}/{q['native_success']:.2f}"
+        log(
+            f"{q['setting']:<42} {mj['env_steps_per_s'] / 1e3:8.1f} {nt['env_steps_per_s'] / 1e3:7.1f} "
+            f"{q['mjx_over_native']:6.2f} {pen:>15} {q['overshoot_deg']:6.2f} deg "
+            f"{q['solver_error_mm']:7.1f} mm {q['energy_drift']:8.1e} {fit:>11} {ok:>15}"
+        )
+    return {"tuning": quality, "tuning_rows": rows, "genome": source}
+
+
+def _genome(args, cfg):
+    """(genome, description): --genome FILE (a run's best.npz) or the prior mean."""
+    from quadstep import ann
+
+    if not args.genome:
+        return np.asarray(
+            ann.prior_mean(cfg.ann)
+        ), "the prior-mean genome (pass --genome RUN/best.npz for an evolved gait)"
+    try:
+        with np.load(args.genome, allow_pickle=False) as z:
+            g = np.asarray(z["genome"], np.float32)
+    except (OSError, KeyError, ValueError) as e:
+        raise BenchError(
+            f"--genome {args.genome}: cannot read a genome from it ({e}); pass a run's best.npz"
+        ) from None
+    if g.shape != (cfg.ann.n_genes,):
+        raise BenchError(
+            f"--genome {args.genome} has {g.shape} genes; this config needs ({cfg.ann.n_genes},)"
+        )
+    return g, f"the genome in {args.genome}"
+
+
 def _fmt_bytes(n) -> str:
     if n is None:
         return "-"
@@ -410,6 +643,8 @@ def _row_line(label: str, r: dict) -> str:
         f"{r['env_steps_per_s'] / 1e3:9.1f}k steps/s",
         f"{r['s_per_generation']:8.3f} s/gen",
     ]
+    if r.get("env_steps_per_cpu_s"):
+        parts.append(f"{r['env_steps_per_cpu_s'] / 1e3:7.1f}k steps/cpu-s")
     if "compile_s" in r:
         parts.append(f"compile {r['compile_s']:6.1f} s")
     if "peak_bytes" in r:
@@ -449,7 +684,14 @@ def run(args, log=print) -> dict:
         f"median of {repeats} after a warm-up\n"
     )
 
-    mj = time_mjx(world, cfg, repeats, n_dev)
+    items = [prepare_mjx(world, cfg, n_dev)]
+    if not args.no_native:
+        items.append(prepare_native(world, cfg, nthread))
+    if not args.no_profile:
+        items.extend(prepare_physics(world, cfg, n_dev, nthread))
+    rows = measure(items, repeats)
+    by = {r["engine"]: r for r in rows}
+    mj = by["mjx"]
     log(_row_line(f"MJX, {mj['devices']} device(s)", mj))
     probe = warm_start(config_mod.to_dict(cfg), cache_dir, mj["devices"])
     mj["warm_start"] = probe
@@ -457,26 +699,27 @@ def run(args, log=print) -> dict:
         log(f"  warm start: failed ({probe['error']})")
     else:
         log(
-            f"  compile: cold {mj['compile_s']:.1f} s (trace {mj['trace_s']:.1f} s); warm, in a fresh process: "
-            f"compile {probe['compile_s']:.1f} s, import+trace+compile {probe['total_s']:.1f} s "
-            f"(process {probe['process_wall_s']:.1f} s)"
+            f"  compile: cold {mj['compile_s']:.1f} s (+ trace {mj['trace_s']:.1f} s); warm, in a fresh "
+            f"process: compile {probe['compile_s']:.1f} s (+ trace {probe['trace_s']:.1f} s, imports "
+            f"{probe['import_s']:.1f} s; process {probe['process_wall_s']:.1f} s)"
         )
-    rows = [mj]
-    if not args.no_native:
-        nt = time_native(world, cfg, repeats, nthread)
+    if "native" in by:
+        nt = by["native"]
         log(_row_line(f"native MuJoCo, {nt['threads']} threads", nt))
         log(
             f"  native split: controller call {nt['controller_s']:.2f} s, physics {nt['physics_s']:.2f} s, "
             f"host copies {nt['host_s']:.2f} s"
         )
-        rows.append(nt)
         res["mjx_over_native"] = mj["env_steps_per_s"] / nt["env_steps_per_s"]
-        log(f"MJX / native throughput: {res['mjx_over_native']:.2f}x")
-    if not args.no_profile:
-        prof = profile_physics(world, cfg, repeats, n_dev, nthread)
-        for r in prof:
+        res["mjx_over_native_cpu"] = mj["env_steps_per_cpu_s"] / nt["env_steps_per_cpu_s"]
+    for r in rows:
+        if "physics only" in r["engine"]:
             log(_row_line(r["engine"], r))
-        rows.extend(prof)
+    if "native" in by:
+        log(
+            f"MJX / native throughput: {res['mjx_over_native']:.2f}x "
+            f"(per CPU-second: {res['mjx_over_native_cpu']:.2f}x)"
+        )
     res["main"] = rows
 
     scaling = []
@@ -505,17 +748,20 @@ def run(args, log=print) -> dict:
 
 
 def _scaling_row(world, cfg, key, value, repeats, n_dev, nthread, args, log) -> list[dict]:
-    mj = time_mjx(world, cfg, repeats, n_dev)
-    mj[key] = value
-    out = [mj]
-    line = _row_line(f"  {key} {value:g}: MJX", mj)
+    items = [prepare_mjx(world, cfg, n_dev)]
     if not args.no_native:
-        nt = time_native(world, cfg, repeats, nthread)
-        nt[key] = value
-        out.append(nt)
-        line += f"  | native {nt['env_steps_per_s'] / 1e3:7.1f}k  MJX/native {mj['env_steps_per_s'] / nt['env_steps_per_s']:.2f}x"
+        items.append(prepare_native(world, cfg, nthread))
+    rows = measure(items, repeats)
+    for r in rows:
+        r[key] = value
+    mj = rows[0]
+    line = _row_line(f"  {key} {value:g}: MJX", mj)
+    if len(rows) > 1:
+        nt = rows[1]
+        ratio = mj["env_steps_per_s"] / nt["env_steps_per_s"]
+        line += f"  | native {nt['env_steps_per_s'] / 1e3:7.1f}k  MJX/native {ratio:.2f}x"
     log(line)
-    return out
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -526,7 +772,7 @@ def main(argv: list[str] | None = None) -> int:
     from quadstep.world import WorldError
 
     try:
-        res = run(args)
+        res = tuning(args) if args.tuning else run(args)
     except (BenchError, ConfigError, WorldError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,87 @@
+"""The bench runs, prints every figure and writes them as JSON (figures are never asserted)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+from quadstep import bench
+
+TINY = ["--population", "4", "--starts", "2", "--seconds", "0.05", "--repeats", "1", "--nthread", "2"]
+
+
+def _run(args, tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    return subprocess.run(
+        [sys.executable, "-m", "quadstep.bench", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        cwd=tmp_path,
+        check=False,
+    )
+
+
+def _positive(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
+    out = tmp_path / "bench.json"
+    r = _run(
+        [*TINY, "--scaling-populations", "", "--scaling-seconds", "", "--no-profile", "--json", str(out)],
+        tmp_path,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    for text in (
+        "MJX, 2 device(s)",
+        "native MuJoCo, 2 threads",
+        "MJX / native throughput",
+        "warm, in a fresh",
+    ):
+        assert text in r.stdout, r.stdout
+    res = json.loads(out.read_text())
+    mj, nt = res["main"][0], res["main"][1]
+    assert (mj["engine"], nt["engine"]) == ("mjx", "native")
+    for key in ("env_steps_per_s", "s_per_generation", "compile_s", "peak_bytes", "temp_bytes"):
+        assert _positive(mj[key]), key
+    assert _positive(nt["env_steps_per_s"]) and _positive(nt["physics_s"])
+    assert _positive(res["mjx_over_native"])
+    assert _positive(mj["warm_start"]["compile_s"]), mj["warm_start"]
+    assert res["machine"]["cores"] >= 1 and res["config"]["ga"]["population"] == 4
+
+
+@pytest.mark.slow
+def test_bench_scaling_and_profile_rows(tmp_path):
+    out = tmp_path / "bench.json"
+    r = _run(
+        [*TINY, "--scaling-populations", "4,8", "--scaling-seconds", "0.1", "--json", str(out)], tmp_path
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    engines = [row["engine"] for row in res["main"]]
+    assert "mjx physics only" in engines and "native physics only" in engines
+    pops = [row["population"] for row in res["scaling"] if "population" in row and row["engine"] == "mjx"]
+    assert pops == [4, 8]
+    mem = {row["population"]: row["peak_bytes"] for row in res["scaling"] if row.get("population")}
+    assert mem[8] > mem[4], "memory grows with the population"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--repeats", "0"], "--repeats=0 must be >= 1"),
+        (["--scaling-populations", "64,many"], "expected comma-separated numbers"),
+        (["--scaling-populations", "1"], "scaling populations must be >= 2"),
+        (["--set", "world.iterations=0"], "world.iterations"),
+        (["--set", "ga.popsize=3"], "Did you mean 'ga.population'"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(args, message, capsys):
+    assert bench.main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
