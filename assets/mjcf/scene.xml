@@ -22,7 +22,8 @@
     <headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4" specular="0.1 0.1 0.1"/>
     <rgba haze="0.78 0.84 0.9 1"/>
     <global offwidth="1280" offheight="720"/>
-    <quality shadowsize="4096"/>
+    <!-- 2048: shadows look the same as 4096 up to 720p and render a third faster on CPUs -->
+    <quality shadowsize="2048"/>
   </visual>
 
   <asset>
