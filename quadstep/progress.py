@@ -257,6 +257,7 @@ FILE_NOTES = {
     "run.json": "seed, command line, versions, devices, timings",
     "metrics.csv": "one row per generation",
     "best.npz": "the best genome",
+    "best_history.npz": "every genome that raised the best so far",
     "summary.json": "the best genome on held-out starts: success, distances",
     "fitness.png": "fitness per generation",
     "fitness_spread.png": "the population's fitness spread per generation",

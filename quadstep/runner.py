@@ -7,6 +7,8 @@ The run directory holds:
   best.npz      the best genome (``np.load(path, allow_pickle=False)``)
   summary.json  the best genome re-evaluated (``quadstep.report``)
   fitness.png, path.png, joint2.png   the plots (paper Figs. 2 and 3)
+  fitness_spread.png  the population's fitness spread per generation
+  best.mp4      a video of the best individual (``quadstep.video``; video=False skips it)
   checkpoints/  ckpt-GGGGGG.npz, the newest few (``quadstep.checkpoint``): a run
                 killed at any moment continues with ``--resume`` bit for bit
 
