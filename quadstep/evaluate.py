@@ -205,7 +205,9 @@ class Episode:
 
         s, dt = self.summary, self.dt
         to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
-        past_face = np.nonzero(self.trajectory.pos[:, 0] > self.run.world.cfg.step_x)[0]
+        # while the episode ran: a creature that fell may still tumble over the face afterwards
+        t = self.trajectory
+        past_face = np.nonzero((t.pos[:, 0] > self.run.world.cfg.step_x) & t.active)[0]
         return {
             "run": str(self.run.dir),
             "genome": self.run.genome_source,
