@@ -5,6 +5,12 @@ sets ``--xla_force_host_platform_device_count`` to the core count, and must run
 before jax is imported (``python -m quadstep.train`` does so first thing).  On
 a GPU machine the GPUs are the devices and nothing needs setting.
 
+It also turns off XLA's YNNPACK fusions on CPU
+(``--xla_cpu_experimental_ynn_fusion_type=``): with them, an MJX episode loop run
+on two or more CPU devices at once kept every step's buffers until the loop
+ended, 22 GB for 512 episodes of 1500 steps against 1 GB without them, and it
+ran slower too (see docs/performance.md).
+
 The batch of episodes (population x starts) is split along its leading axis;
 model and genomes are replicated.  MJX needs Auto axis types (jax 0.12's
 make_mesh defaults to Explicit, and MJX then raises ShardingTypeError).
@@ -23,21 +29,35 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-def configure_host_devices(n: int | None = None) -> None:
-    """Ask XLA for n CPU devices (default: one per core) unless XLA_FLAGS sets it.
+NO_YNN_FUSION = "--xla_cpu_experimental_ynn_fusion_type="
 
-    Raises RuntimeError if jax was already imported: the flag would be ignored.
+
+def xla_flags(n: int | None = None, flags: str = "") -> str:
+    """flags plus one CPU device per core (or n) and no YNNPACK fusions, unless flags set them."""
+    out = flags.split()
+    if not any("xla_force_host_platform_device_count" in f for f in out):
+        out.append(f"--xla_force_host_platform_device_count={n or cpu_count()}")
+    if not any("xla_cpu_experimental_ynn_fusion_type" in f for f in out):
+        out.append(NO_YNN_FUSION)
+    return " ".join(out)
+
+
+def configure_host_devices(n: int | None = None) -> None:
+    """Set XLA_FLAGS for n CPU devices (default: one per core) and no YNNPACK
+    fusions (see the module docstring), keeping whatever XLA_FLAGS already sets.
+
+    Raises RuntimeError if jax was already imported: the flags would be ignored.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
+    wanted = xla_flags(n, flags)
+    if wanted == flags:
         return
     if "jax" in sys.modules:
         raise RuntimeError(
-            "configure_host_devices() must run before jax is imported; "
-            "set XLA_FLAGS=--xla_force_host_platform_device_count=N yourself instead"
+            "configure_host_devices() must run before jax is imported; set "
+            f"XLA_FLAGS='{xla_flags(n)}' in the environment instead"
         )
-    n = n or cpu_count()
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    os.environ["XLA_FLAGS"] = wanted
 
 
 def batch_shardings(n_devices: int | None = None):

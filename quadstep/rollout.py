@@ -396,18 +396,30 @@ def make_evaluate(world: World, cfg: Config, sharding=None):
     """Build ``evaluate(mx, genomes (P, G), starts (K,...)) -> Summary of (P, K)``.
 
     The P*K episodes run as one vmapped batch; with ``sharding`` (a
-    NamedSharding over the batch axis) they are split across devices.
+    NamedSharding over the batch axis) they are split across devices by
+    ``shard_map``: each device scans its own slice, with no communication
+    inside the episode loop.  (Left to the SPMD partitioner, the same program
+    ran, but on XLA's CPU devices its memory grew with every step of the
+    episode: 22 GB for 512 episodes of 1500 steps, against 1.3 GB this way.)
     """
     rollout = make_rollout(world, cfg, record=False)
     batched = jax.vmap(rollout, in_axes=(None, 0, 0))
+    if sharding is not None:
+        spec = sharding.spec
+        # check_vma=False: MJX's solver builds lax.cond branches whose outputs
+        # differ only in their varying-manual-axes type, which shard_map's check rejects
+        batched = jax.shard_map(
+            batched,
+            mesh=sharding.mesh,
+            in_specs=(jax.sharding.PartitionSpec(), spec, spec),
+            out_specs=spec,
+            check_vma=False,
+        )
 
     def evaluate(mx, genomes: jax.Array, starts: Start) -> Summary:
         p, k = genomes.shape[0], starts.qpos.shape[0]
         g = jnp.repeat(genomes, k, axis=0)
         s = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
-        if sharding is not None:
-            g = jax.lax.with_sharding_constraint(g, sharding)
-            s = jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), s)
         out = batched(mx, g, s)
         return jax.tree.map(lambda x: x.reshape((p, k) + x.shape[1:]), out)
 

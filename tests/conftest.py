@@ -6,7 +6,9 @@ the one under test.  Compiled functions are session fixtures: each compiles once
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+from quadstep import devices  # noqa: E402  (imports no jax)
+
+os.environ["XLA_FLAGS"] = devices.xla_flags(2, os.environ.get("XLA_FLAGS", ""))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
