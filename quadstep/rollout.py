@@ -398,9 +398,8 @@ def make_evaluate(world: World, cfg: Config, sharding=None):
     The P*K episodes run as one vmapped batch; with ``sharding`` (a
     NamedSharding over the batch axis) they are split across devices by
     ``shard_map``: each device scans its own slice, with no communication
-    inside the episode loop.  (Left to the SPMD partitioner, the same program
-    ran, but on XLA's CPU devices its memory grew with every step of the
-    episode: 22 GB for 512 episodes of 1500 steps, against 1.3 GB this way.)
+    inside the episode loop.  On CPU devices run with ``devices.xla_flags``
+    (YNNPACK fusions off): with them the loop's memory grew with every step.
     """
     rollout = make_rollout(world, cfg, record=False)
     batched = jax.vmap(rollout, in_axes=(None, 0, 0))
