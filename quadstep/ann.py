@@ -41,6 +41,8 @@ class ANNConfig:
       prior_feed, prior_b: Feed and b that the prior mean's output biases give
         when the hidden layer is silent; a creature that walks from generation 0
         (the prototype's finding) instead of one that must first discover rhythm.
+      angle_scale_deg: goal angle that reads +-1 at the input (deg).
+      step_scale: step distance that reads +-1 at the input (m).
     """
 
     hidden: int = 16
@@ -48,6 +50,8 @@ class ANNConfig:
     init_std: float = 0.1
     prior_feed: float = -1.0
     prior_b: float = 4.5
+    angle_scale_deg: float = 90.0
+    step_scale: float = 0.5
 
     @property
     def n_genes(self) -> int:

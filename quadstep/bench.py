@@ -174,6 +174,7 @@ def machine() -> dict:
         "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "jax_devices": [str(d) for d in jax.local_devices()],
         "platform": jax.default_backend(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "python": platform.python_version(),
     }
 
@@ -444,7 +445,11 @@ TUNING = (
     ("4 contact slots", ("world.max_contacts=4",)),
     ("CG solver", ("world.solver=cg",)),
     (
-        "all four (no limits, ls 1, 4 slots, CG)",
+        "no limits, ls 1, 4 slots",
+        ("world.joint_limits=false", "world.ls_iterations=1", "world.max_contacts=4"),
+    ),
+    (
+        "no limits, ls 1, 4 slots, CG",
         ("world.joint_limits=false", "world.ls_iterations=1", "world.max_contacts=4", "world.solver=cg"),
     ),
     ("converged solver (4 / 8)", ("world.iterations=4", "world.ls_iterations=8")),
@@ -457,14 +462,17 @@ def _penetration(world, traj) -> np.ndarray:
     """Deepest foot penetration (m) into the floor or the step's top per episode, while active.
 
     From the recorded foot centres: the surface under a foot is the step's top
-    over the platform and the floor elsewhere (a foot against the step's front
-    face is not counted).  traj fields (K, T, ...)."""
+    over the platform and the floor elsewhere.  Feet within two radii of the
+    step's front edge are left out: there a foot meets the face or the corner,
+    not the surface below it.  traj fields (K, T, ...)."""
     w = world.cfg
     r = float(world.model.geom_size[world.foot_geoms[0], 0])
     x, y, z = (traj.foot_pos[..., i] for i in range(3))
-    on_step = (x >= w.step_x) & (x <= w.step_x + w.step_depth) & (np.abs(y) <= w.step_width / 2)
+    inside = (np.abs(y) <= w.step_width / 2) & (x <= w.step_x + w.step_depth)
+    on_step = inside & (x >= w.step_x)
+    near_edge = inside & (np.abs(x - w.step_x) < 2 * r)
     surface = np.where(on_step, world.step_height, 0.0)
-    pen = np.maximum(0.0, surface + r - z) * traj.active[..., None]
+    pen = np.maximum(0.0, surface + r - z) * (traj.active[..., None] & ~near_edge)
     return pen.max(axis=(1, 2))
 
 
@@ -577,6 +585,26 @@ def tuning(args, log=print) -> dict:
         }
         quality.append(q)
         log(f"  prepared {label}")
+    # the gait in reference physics: native MuJoCo, the MJCF as designed, a converged solver
+    ref_cfg = config_mod.override(
+        base,
+        [
+            "world.iterations=50",
+            "world.ls_iterations=50",
+            "world.joint_limits=true",
+            "world.max_contacts=0",
+            "world.solver=newton",
+            f"rollout.episode_seconds={args.tuning_episode}",
+        ],
+    )
+    ref_world = world_mod.load(ref_cfg.world)
+    ref_starts = rollout.sample_starts(ref_world, ref_cfg, jax.random.key(12345), k)
+    ev_r = native.evaluate(ref_world, ref_cfg, genome, ref_starts, nthread=nthread)
+    reference = {
+        "fitness": float(ev_r.summary.fitness.mean()),
+        "success": float(success.episode_success(ev_r.summary).mean()),
+        "unstable": int(ev_r.summary.unstable.sum()),
+    }
     rows = measure(items, args.repeats)
     by = {r["engine"]: r for r in rows}
     head = (
@@ -602,7 +630,11 @@ def tuning(args, log=print) -> dict:
             f"{q['mjx_over_native']:6.2f} {pen:>15} {q['overshoot_deg']:6.2f} deg "
             f"{q['solver_error_mm']:7.1f} mm {q['energy_drift']:8.1e} {fit:>11} {ok:>15}"
         )
-    return {"tuning": quality, "tuning_rows": rows, "genome": source}
+    log(
+        f"reference (native, the MJCF as designed, 50 / 50 solver iterations): E {reference['fitness']:.0f}, "
+        f"success {reference['success']:.2f}, unstable {reference['unstable']}"
+    )
+    return {"tuning": quality, "tuning_rows": rows, "reference": reference, "genome": source}
 
 
 def _genome(args, cfg):
@@ -679,8 +711,9 @@ def run(args, log=print) -> dict:
     p, k, t = cfg.ga.population, cfg.rollout.n_starts, rollout.n_steps(cfg)
     w = cfg.world
     log(
-        f"generation: population {p} x {k} starts x {t} steps (dt {w.timestep} s, solver iterations "
-        f"{w.iterations}, line search {w.ls_iterations}, joint limits {'on' if w.joint_limits else 'off'}); "
+        f"generation: population {p} x {k} starts x {t} steps (dt {w.timestep} s, {w.solver} solver, "
+        f"{w.iterations} iteration(s), line search {w.ls_iterations}, joint limits "
+        f"{'on' if w.joint_limits else 'off'}, contact slots {w.max_contacts or 'one per pair'}); "
         f"median of {repeats} after a warm-up\n"
     )
 

@@ -186,6 +186,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"unknown strategy {ga.strategy!r}.{hint} Valid: {', '.join(STRATEGIES)}")
     if cfg.success.heldout_starts < 1 or not 0 < cfg.success.rate <= 1:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
+    if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0:
+        raise ConfigError("ga.champion_candidates and ga.champion_starts must be >= 0")
+    if not (cfg.ann.angle_scale_deg > 0 and cfg.ann.step_scale > 0):
+        raise ConfigError("ann.angle_scale_deg and ann.step_scale must be > 0 (input scales)")
     if cfg.ann.hidden < 1:
         raise ConfigError(f"ann.hidden={cfg.ann.hidden} must be >= 1")
     if not cfg.ann.temperature > 0:

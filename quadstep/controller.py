@@ -1,12 +1,15 @@
 """The controller: sensors -> ANN -> (Feed, b) -> CPG -> joint targets.
 
 One call of ``step`` is one control step.  The ANN inputs (section 3.2) are read
-from the MJCF's torso sensors and scaled into about [-1, 1], the range in which
-the T = 0.2 sigmoid is not saturated for small weights:
+from the MJCF's torso sensors and scaled into [-1, 1], the range in which the
+T = 0.2 sigmoid responds to small weights (scales in ``ann.ANNConfig``):
 
-    0  goal distance  D / D0                  (D0: the start's distance)
-    1  goal angle     atan2(y, x) of the goal in the torso frame / pi
-    2  step distance  (x_step - x_torso) / D0, clipped to [-1, 1]; < 0 past it
+    0  goal distance  D / D0, clipped to [0, 1] (D0: the start's distance)
+    1  goal angle     atan2(y, x) of the goal in the torso frame / angle_scale,
+                      clipped (angle_scale 90 deg: a goal 10 deg off reads 0.11)
+    2  step distance  (x_step - x_torso) / step_scale, clipped; < 0 past the face
+                      (step_scale 0.5 m, about a body length: the input moves
+                      most while the legs are at the step)
     3-6 joint-1 angle of FL, FR, HL, HR / its range limit (50 deg)
 """
 
@@ -51,15 +54,16 @@ def observe(world: World, sensordata: jax.Array) -> Observation:
     )
 
 
-def ann_inputs(world: World, obs: Observation) -> jax.Array:
-    """The 7 scaled ANN inputs (see the module docstring)."""
+def ann_inputs(world: World, cfg: ann.ANNConfig, obs: Observation) -> jax.Array:
+    """The 7 scaled ANN inputs (see the module docstring), (7,)."""
     d0 = world.start_distance
     goal_xy = obs.goal_local[:2]
+    angle = jnp.arctan2(goal_xy[1], goal_xy[0])
     return jnp.concatenate(
         [
-            jnp.linalg.norm(goal_xy)[None] / d0,
-            jnp.arctan2(goal_xy[1], goal_xy[0])[None] / jnp.pi,
-            jnp.clip(-obs.step_dx / d0, -1.0, 1.0)[None],
+            jnp.clip(jnp.linalg.norm(goal_xy) / d0, 0.0, 1.0)[None],
+            jnp.clip(angle / jnp.deg2rad(cfg.angle_scale_deg), -1.0, 1.0)[None],
+            jnp.clip(-obs.step_dx / cfg.step_scale, -1.0, 1.0)[None],
             obs.j1 / jnp.asarray(world.j1_limit, obs.j1.dtype),
         ]
     )
@@ -79,7 +83,7 @@ def step(
       new CPG state; ctrl (12,), target angles (rad) clipped to the actuator
       ranges; and the ANN outputs (16,) for analysis.
     """
-    out = ann.forward(ann_cfg, params, ann_inputs(world, obs))
+    out = ann.forward(ann_cfg, params, ann_inputs(world, ann_cfg, obs))
     feed, b = ann.cpg_params(out)
     cpg_state = cpg.step(cpg_cfg, cpg_state, feed, b, world.cfg.timestep)
     lo, hi = world.model.actuator_ctrlrange.T

@@ -224,7 +224,7 @@ class Episode:
             "fitness": round(float(s.fitness), 3),
             "fallen": bool(s.fallen),
             "unstable": bool(s.unstable),
-            "climb_order": "-".join(success.climb_order(self.trajectory.contact_step)),
+            "climb_order": "-".join(success.order_from_first_steps(s.foot_on_step)),
             "compute_s": round(self.compute_s, 2),
         }
 

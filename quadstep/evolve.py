@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from evosax import algorithms as ea
 from evosax.algorithms.population_based.base import (
@@ -56,16 +57,23 @@ class GAConfig:
       distribution at the start (ES), in genome units.
     generations_per_call: generations scanned in one compiled call (logging,
       checkpoints and Ctrl-C happen between calls).
+    champion_candidates: at the end, the best-so-far genome and this many of the
+      last generation's best are scored again from ``champion_starts`` fresh
+      validation starts, and the best of them becomes best.npz (0: the best-so-far,
+      whose record is the maximum of many noisy scores, a winner's curse).
+    champion_starts: validation starts of that final choice.
     """
 
     strategy: str = "elitist_ga"
     population: int = 128
-    generations: int = 100
+    generations: int = 60
     elites: int = 8
     tournament: int = 3
     crossover_rate: float = 0.5
     mutation_std: float = 0.05
     generations_per_call: int = 5
+    champion_candidates: int = 8
+    champion_starts: int = 32
 
 
 @struct.dataclass
@@ -213,15 +221,41 @@ class GenMetrics(NamedTuple):
 
 class Keys(NamedTuple):
     """The run's named keys: init (prior sample), train (generations), heldout
-    (success judged on starts that training never saw)."""
+    (success judged on starts that training never saw), validation (the final
+    choice of the champion among the last elites; never used for the judgement)."""
 
     init: jax.Array
     train: jax.Array
     heldout: jax.Array
+    validation: jax.Array
 
 
 def run_keys(seed: int) -> Keys:
-    return Keys(*jax.random.split(jax.random.key(seed), 3))
+    return Keys(*jax.random.split(jax.random.key(seed), 4))
+
+
+def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The genomes the champion is chosen from: the best-so-far genome and the n
+    best of the last generation (population-based strategies keep it in their state).
+
+    Returns numpy (genomes (C, G), their training fitness E (C,), generation (C,)).
+    The last generation's genomes were scored from that generation's starts; an
+    elite that survives many generations has been re-scored from new starts each
+    time, so its last score is no luckier than any other.
+    """
+    g = [np.asarray(state.best_genome)]
+    f = [float(state.best_fitness)]
+    gen = [int(state.best_generation)]
+    st = state.strategy
+    if n > 0 and hasattr(st, "population") and hasattr(st, "fitness"):
+        fit = -np.asarray(st.fitness)  # evosax minimises -E
+        pop = np.asarray(st.population)
+        for i in np.argsort(-fit)[:n]:
+            if np.isfinite(fit[i]) and not np.array_equal(pop[i], g[0]):
+                g.append(pop[i])
+                f.append(float(fit[i]))
+                gen.append(int(state.generation) - 1)
+    return np.stack(g), np.array(f, np.float32), np.array(gen, np.int32)
 
 
 def generation_keys(keys: Keys, generation) -> tuple[jax.Array, jax.Array, jax.Array]:

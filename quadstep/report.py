@@ -12,8 +12,69 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def choose_champion(an, cfg, seed: int, state) -> dict:
+    """The genome best.npz holds: of the best-so-far genome and the last generation's
+    best ``ga.champion_candidates``, the one that succeeds from the most of
+    ``ga.champion_starts`` validation starts (``Keys.validation``: neither training's
+    nor the held-out judgement's), ties broken by its mean fitness from them.
+
+    Training fitness is a mean over a few starts and its top is a winner's curse
+    (a chaotic gait that was lucky on them); the validation starts measure what
+    the held-out judgement will, without touching its starts.
+
+    Returns a dict: genome (G,), fitness and generation (its training record),
+    validation_fitness, and the candidates' figures.
+    """
+    import numpy as np
+
+    from quadstep import evolve, rollout
+
+    genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
+    if cfg.ga.champion_starts < 1 or len(genomes) == 1:
+        return {
+            "genome": genomes[0],
+            "fitness": float(fits[0]),
+            "generation": int(gens[0]),
+            "validation_fitness": float("nan"),
+            "chosen_from": "best so far (no validation)",
+        }
+    keys = evolve.run_keys(seed)
+    starts = rollout.sample_starts(an.world, cfg, keys.validation, cfg.ga.champion_starts)
+    evs = [an.evaluate(g, starts) for g in genomes]
+    val = np.array([float(np.mean(ev.summary.fitness)) for ev in evs])
+    ok = np.array([float(np.mean(ev.success)) for ev in evs])
+    i = int(np.lexsort((-val, -ok))[0])
+    return {
+        "genome": genomes[i],
+        "fitness": float(fits[i]),
+        "generation": int(gens[i]),
+        "validation_fitness": float(val[i]),
+        "validation_success": float(ok[i]),
+        "chosen_from": "best so far" if i == 0 else f"last generation's rank {i}",
+        "candidates": [
+            {
+                "training_fitness": float(f),
+                "generation": int(g),
+                "validation_fitness": float(v),
+                "validation_success": float(o),
+            }
+            for f, g, v, o in zip(fits, gens, val, ok, strict=True)
+        ],
+    }
+
+
 def final_evaluation(
-    world, cfg, seed, best, best_fit, best_gen, out: Path, plots: bool, metrics, video: bool = False
+    world,
+    cfg,
+    seed,
+    best,
+    best_fit,
+    best_gen,
+    out: Path,
+    plots: bool,
+    metrics,
+    video: bool = False,
+    analyser=None,
 ) -> dict:
     """Re-evaluate the best genome, judge it on held-out starts, draw the plots; with
     ``video``, film it from the first held-out start it succeeds from (best.mp4)."""
@@ -24,12 +85,15 @@ def final_evaluation(
     from quadstep import plots as plots_mod
     from quadstep import success as success_mod
 
-    an = analysis.Analyser(world, cfg)
+    an = analyser or analysis.Analyser(world, cfg)
     own = an.evaluate(best, an.training_starts(seed, best_gen))
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own.summary.fitness)[None])[0])
     held = an.evaluate(best, an.heldout_starts(seed))
     ok = held.success
-    orders = ["-".join(success_mod.climb_order(held.trajectory.contact_step[i])) for i in range(len(ok))]
+    # the order the feet first stood on the step's top (contact with its face is not climbing)
+    orders = [
+        "-".join(success_mod.order_from_first_steps(held.summary.foot_on_step[i])) for i in range(len(ok))
+    ]
     summary = {
         "best_fitness": best_fit,
         "best_generation": best_gen,

@@ -39,7 +39,10 @@ class RolloutConfig:
     pos_noise: start x, y uniform in +-this (m).
     joint_noise_deg: start joint angles uniform in +-this (deg).
     aggregate: how a genome's K start fitnesses become one: "mean", "min", or
-      "qNN" (the NN-th percentile, e.g. "q25").
+      "qNN" (the NN-th percentile, e.g. "q25").  "min" by default: a genome is
+      worth its worst start, so evolution is paid for gaits that work from every
+      start (with "mean", one lucky start carries three failures; seed 0's
+      champion then succeeded from 23 of 32 held-out starts, with "min" 32 of 32).
     """
 
     episode_seconds: float = 15.0
@@ -48,7 +51,7 @@ class RolloutConfig:
     yaw_noise_deg: float = 5.0
     pos_noise: float = 0.02
     joint_noise_deg: float = 2.0
-    aggregate: str = "mean"
+    aggregate: str = "min"
 
     def check(self) -> None:
         if not self.episode_seconds > 0:

@@ -430,26 +430,42 @@ def run(
     run_s = time.perf_counter() - t_run
     meta.setdefault("compile_s", 0.0)
 
-    best = np.asarray(state.best_genome)
-    best_fit = float(state.best_fitness)
-    best_gen = int(state.best_generation)
+    from quadstep import analysis
+    from quadstep.report import choose_champion, final_evaluation
+
+    an = analysis.Analyser(world, cfg)
+    log(
+        f"choosing the champion: the best-so-far genome and the last generation's best "
+        f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"
+    )
+    champion = choose_champion(an, cfg, seed, state)
+    best = champion.pop("genome")
+    best_fit, best_gen = champion["fitness"], champion["generation"]
     checkpoint.atomic_write(
         out / "best.npz",
-        lambda fh: np.savez(fh, genome=best, fitness=best_fit, generation=best_gen, seed=seed),
+        lambda fh: np.savez(
+            fh,
+            genome=best,
+            fitness=best_fit,
+            generation=best_gen,
+            seed=seed,
+            validation_fitness=champion["validation_fitness"],
+        ),
     )
     meta.update(
         run_s=round(run_s, 2),
         generations=cfg.ga.generations,
         median_env_steps_per_s=round(float(np.median([r["env_steps_per_s"] for r in metrics]))),
     )
-    from quadstep.report import final_evaluation
-
     log.close()  # the bar ends here; what follows prints plain lines
     log(
         f"final evaluation: the best genome from {cfg.success.heldout_starts} held-out starts"
         + (", and its video" if video else "")
     )
-    summary = final_evaluation(world, cfg, seed, best, best_fit, best_gen, out, plots, metrics, video)
+    summary = final_evaluation(
+        world, cfg, seed, best, best_fit, best_gen, out, plots, metrics, video, analyser=an
+    )
+    summary["champion"] = champion
     if "error" in summary.get("video", {}):
         log(f"warning: {summary['video']['error']}")
     summary["run"] = {k: meta[k] for k in ("compile_s", "run_s", "median_env_steps_per_s")}

@@ -2,7 +2,8 @@
 
 An episode succeeds when the torso has crossed the step (every foot has been
 beyond the step's front face, so on top of the platform), has come within the
-goal radius (``world.goal_radius``, 0.2 m: about one body length), and had not
+goal radius (``world.goal_radius``, 0.25 m: about one body length, the torso's
+centre within a body's reach of the goal), and had not
 fallen or gone unstable before it got there.  A controller succeeds when at
 least ``rate`` of ``heldout_starts`` randomised starts, drawn from a key that
 training never uses, are successful episodes: a gait that works from one start
@@ -78,7 +79,22 @@ def climb_order(contact_step: np.ndarray) -> tuple[str, ...]:
     leg order FL, FR, HL, HR.
     """
     contact_step = np.asarray(contact_step, bool)
-    first = [int(np.argmax(contact_step[:, f])) if contact_step[:, f].any() else None for f in range(4)]
-    legs = [f for f in range(4) if first[f] is not None]
-    legs.sort(key=lambda f: (first[f], f))
+    if contact_step.ndim != 2 or contact_step.shape[1] != 4:
+        raise ValueError(
+            f"contact_step must be (T, 4) booleans, one column per foot; got {contact_step.shape}"
+        )
+    first = np.where(contact_step.any(axis=0), np.argmax(contact_step, axis=0), -1)
+    return order_from_first_steps(first)
+
+
+def order_from_first_steps(first_step: np.ndarray) -> tuple[str, ...]:
+    """Legs in the order of their first step index (4,) (-1: never, left out).
+
+    ``Summary.foot_on_step`` (the first step each foot stood on the step's top)
+    gives the order the legs climbed the step; ties keep FL, FR, HL, HR.
+    """
+    first = [int(x) for x in np.asarray(first_step).reshape(-1)]
+    if len(first) != 4:
+        raise ValueError(f"first_step must hold one step index per foot (4,); got {len(first)}")
+    legs = sorted((f for f in range(4) if first[f] >= 0), key=lambda f: (first[f], f))
     return tuple(C.LEGS[f] for f in legs)

@@ -30,7 +30,8 @@ class WorldConfig:
       step_depth, step_width: extent of the step platform along x and y (m).
       goal_x, goal_y: the goal, on top of the step (m).
       goal_radius: the torso within this horizontal distance of the goal has
-        reached it (m): about one body length.
+        reached it (m): the torso centre within 0.25 m puts its head over the goal
+        (the torso is 0.4 m long).
       timestep: physics step (s); the controller runs every step.
       iterations, ls_iterations: constraint solver iterations (MJX speed; see
         docs/performance.md for what lower values cost).
@@ -47,12 +48,12 @@ class WorldConfig:
 
     mjcf: str = ""
     step_height_ratio: float = 0.25
-    step_x: float = 0.8
+    step_x: float = 0.6
     step_depth: float = 3.0
     step_width: float = 3.0
-    goal_x: float = 1.6
+    goal_x: float = 1.2
     goal_y: float = 0.0
-    goal_radius: float = 0.2
+    goal_radius: float = 0.25
     timestep: float = 0.01
     iterations: int = 1
     ls_iterations: int = 4

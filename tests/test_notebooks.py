@@ -16,7 +16,7 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 def test_the_notebooks_are_there():
     names = {p.name for p in NOTEBOOKS}
-    assert {"00_quickstart.ipynb", "02_analysis.ipynb"} <= names
+    assert {"00_quickstart.ipynb", "01_paper_reproduction.ipynb", "02_analysis.ipynb"} <= names
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)

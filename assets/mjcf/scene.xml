@@ -41,10 +41,10 @@
            diffuse="0.7 0.7 0.7"/>
     <geom name="floor" type="plane" size="6 6 0.1" material="grid" contype="0" conaffinity="0"/>
     <!-- size and pos are set by quadstep.world: height = step_height_ratio * leg B -->
-    <geom name="step" type="box" size="1.5 1.5 0.025" pos="2.3 0 0.025" material="step"
+    <geom name="step" type="box" size="1.5 1.5 0.025" pos="2.1 0 0.025" material="step"
           contype="0" conaffinity="0"/>
-    <site name="step_edge" pos="0.8 0 0" size="0.01" rgba="1 1 1 0"/>
-    <site name="goal" pos="1.6 0 0.05" size="0.08" type="cylinder" rgba="0.5 0.5 0.5 0.8"/>
+    <site name="step_edge" pos="0.6 0 0" size="0.01" rgba="1 1 1 0"/>
+    <site name="goal" pos="1.2 0 0.05" size="0.25" type="cylinder" rgba="0.5 0.5 0.5 0.8"/>
     <camera name="top" pos="0.8 0 4" xyaxes="1 0 0 0 1 0"/>
   </worldbody>
 

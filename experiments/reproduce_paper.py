@@ -1,0 +1,15 @@
+"""Reproduce the paper's result over many seeds (see ``quadstep.reproduce``).
+
+python experiments/reproduce_paper.py --seeds 0-9 --out runs/reproduce
+python experiments/reproduce_paper.py --config experiments/paper_plain.json --out runs/plain
+"""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from quadstep.reproduce import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main())
