@@ -110,12 +110,19 @@ def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def config_diff(a: dict, b: dict) -> list[str]:
+EXTENSIBLE = ("ga.generations",)
+"""Config keys a resumed run may change: a run's first g generations do not depend on
+how many follow (every generation's keys come from the seed and its index), so
+``--resume RUN --generations N`` extends a run to N, bit for bit as if it had
+been started with N."""
+
+
+def config_diff(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> list[str]:
     """'key: A != B' for every dotted key whose value differs (or is missing) between a and b."""
     fa, fb = _flat(a), _flat(b)
     missing = object()
     diffs = []
-    for k in sorted(fa.keys() | fb.keys()):
+    for k in sorted((fa.keys() | fb.keys()) - set(ignore)):
         va, vb = fa.get(k, missing), fb.get(k, missing)
         if va != vb:
             show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
@@ -316,8 +323,9 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
             f"checkpoint {path} was written by other package versions: {'; '.join(vdiff)}; "
             "resume it with those (uv sync --frozen at that commit) or start a new run"
         )
-    if meta.get("config_hash") != config_hash(cfg_dict):
-        diff = config_diff(meta.get("config", {}), cfg_dict)
+    if meta.get("config_hash") != config_hash(cfg_dict) and (
+        diff := config_diff(meta.get("config", {}), cfg_dict, ignore=EXTENSIBLE)
+    ):
         shown = "; ".join(diff[:5]) + (f"; ... ({len(diff)} keys)" if len(diff) > 5 else "")
         raise CheckpointError(
             f"checkpoint {path} is from another config (checkpoint != this run): "

@@ -66,7 +66,7 @@ class GAConfig:
 
     strategy: str = "elitist_ga"
     population: int = 128
-    generations: int = 60
+    generations: int = 90
     elites: int = 8
     tournament: int = 3
     crossover_rate: float = 0.5

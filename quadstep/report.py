@@ -12,14 +12,17 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def choose_champion(an, cfg, seed: int, state) -> dict:
-    """The genome best.npz holds: of the best-so-far genome and the last generation's
-    best ``ga.champion_candidates``, the one that succeeds from the most of
+def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
+    """The genome best.npz holds: of the best-so-far genome, every earlier genome that
+    raised the best so far (``history``: (generation, genome, fitness) entries, as
+    best_history.npz holds them) and the last generation's best
+    ``ga.champion_candidates``, the one that succeeds from the most of
     ``ga.champion_starts`` validation starts (``Keys.validation``: neither training's
     nor the held-out judgement's), ties broken by its mean fitness from them.
 
-    Training fitness is a mean over a few starts and its top is a winner's curse
-    (a chaotic gait that was lucky on them); the validation starts measure what
+    Training fitness comes from a few starts and its top is a winner's curse (a
+    chaotic gait that was lucky on them), and a later record can be a worse gait
+    than an earlier one; the validation starts measure what
     the held-out judgement will, without touching its starts.
 
     Returns a dict: genome (G,), fitness and generation (its training record),
@@ -30,6 +33,13 @@ def choose_champion(an, cfg, seed: int, state) -> dict:
     from quadstep import evolve, rollout
 
     genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
+    n_last = len(genomes)
+    # newest first: a record broken later was scored higher, and ties go to the first
+    earlier = [h for h in reversed(list(history)) if not any(np.array_equal(h[1], g) for g in genomes)]
+    if earlier:
+        genomes = np.concatenate([genomes, np.stack([np.asarray(h[1], genomes.dtype) for h in earlier])])
+        fits = np.concatenate([fits, np.array([h[2] for h in earlier], fits.dtype)])
+        gens = np.concatenate([gens, np.array([h[0] for h in earlier], gens.dtype)])
     if cfg.ga.champion_starts < 1 or len(genomes) == 1:
         return {
             "genome": genomes[0],
@@ -50,7 +60,11 @@ def choose_champion(an, cfg, seed: int, state) -> dict:
         "generation": int(gens[i]),
         "validation_fitness": float(val[i]),
         "validation_success": float(ok[i]),
-        "chosen_from": "best so far" if i == 0 else f"last generation's rank {i}",
+        "chosen_from": "best so far"
+        if i == 0
+        else (
+            f"last generation's rank {i}" if i < n_last else f"the best so far at generation {int(gens[i])}"
+        ),
         "candidates": [
             {
                 "training_fitness": float(f),

@@ -16,8 +16,11 @@ from the feet's first contacts with the step's top.  It writes
   OUT/fig3_joint2.png               joint-2 angles, front vs hind legs, of the best seed
   OUT/seedN/                        each seed's run directory
 
-A seed's training is skipped when OUT/seedN already holds a finished run (so a killed
-reproduction can be re-run with the same command); ``--force`` retrains.
+A seed's training is skipped when OUT/seedN already holds a finished run of the same
+config (so a killed reproduction can be re-run with the same command), and extended
+when that run has fewer generations (``--resume --generations``: the same result as
+training it with the longer setting); a run of another config is refused;
+``--force`` retrains.
 """
 
 from __future__ import annotations
@@ -91,25 +94,59 @@ def finished(run_dir: Path) -> bool:
         return False
 
 
-def train_seed(cfg, seed: int, run_dir: Path, n_devices: int | None, force: bool) -> float | None:
-    """Train one seed; its wall seconds (None when an existing finished run was kept)."""
+def plan_seed(cfg, run_dir: Path, force: bool) -> str:
+    """What to do with a seed's directory: "train" (nothing finished there, or --force),
+    "keep" (a finished run of this config), "extend" (a finished run of this config
+    with fewer generations).  ValueError if it holds a run of another config."""
+    from quadstep import checkpoint
+    from quadstep import config as config_mod
+
+    if force or not finished(run_dir):
+        return "train"
+    have = json.loads((run_dir / "config.json").read_text())
+    want = config_mod.to_dict(cfg)
+    diff = checkpoint.config_diff(have, want, ignore=checkpoint.EXTENSIBLE)
+    if diff:
+        raise ValueError(
+            f"{run_dir} holds a run of another config (run != asked): {'; '.join(diff[:4])}; "
+            "pass --force to retrain it, or another --out"
+        )
+    g_have, g_want = have["ga"]["generations"], want["ga"]["generations"]
+    if g_have > g_want:
+        raise ValueError(
+            f"{run_dir} ran {g_have} generations, more than the {g_want} asked; pass --force to "
+            "retrain it, or another --out"
+        )
+    return "extend" if g_have < g_want else "keep"
+
+
+def train_seed(cfg, seed: int, run_dir: Path, n_devices: int | None, plan: str) -> float | None:
+    """Train (or extend) one seed; the wall seconds its run has taken in all (None when kept).
+
+    An extended run continues from its last checkpoint (``--resume --generations``): bit
+    for bit the run that was started with the longer setting, and its wall time is the
+    sum of both parts."""
     from quadstep import progress, runner
 
-    if finished(run_dir) and not force:
-        print(f"seed {seed}: {run_dir} already holds a finished run; keeping it (--force retrains)")
+    if plan == "keep":
+        print(f"seed {seed}: {run_dir} already holds this finished run; keeping it (--force retrains)")
         return None
+    before = 0.0
+    if plan == "extend":
+        before = json.loads((run_dir / "wall.json").read_text())["wall_s"]
     t0 = time.perf_counter()
     runner.run(
         cfg,
         seed,
         run_dir,
-        overwrite=True,
+        overwrite=plan == "train",
+        resume=plan == "extend",
         video=False,
         n_devices=n_devices,
         log=progress.Reporter(mode="lines"),
         argv=[sys.executable, *sys.argv],
     )
-    wall = time.perf_counter() - t0
+    wall = before + time.perf_counter() - t0
     (run_dir / "wall.json").write_text(json.dumps({"wall_s": round(wall, 1)}) + "\n")
     return wall
 
@@ -279,11 +316,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     runner.enable_compilation_cache(runner.default_cache_dir() if args.cache_dir is None else args.cache_dir)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    config_mod.save(cfg, out / "config.json")
     if not args.table_only:
+        try:
+            plans = {seed: plan_seed(cfg, out / f"seed{seed}", args.force) for seed in seeds}
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        out.mkdir(parents=True, exist_ok=True)
+        config_mod.save(cfg, out / "config.json")  # the config the seeds were trained with
         for seed in seeds:
-            train_seed(cfg, seed, out / f"seed{seed}", args.devices or None, args.force)
+            train_seed(cfg, seed, out / f"seed{seed}", args.devices or None, plans[seed])
     rows, helds, worlds = [], {}, {}
     for seed in seeds:
         d = out / f"seed{seed}"

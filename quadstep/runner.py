@@ -268,15 +268,21 @@ def _check_resumable(out: Path, cfg_dict: dict, seed: int) -> dict:
     from quadstep import config as config_mod
 
     saved = load_run(out)
-    diff = checkpoint.config_diff(config_mod.to_dict(saved.cfg), cfg_dict)
+    diff = checkpoint.config_diff(config_mod.to_dict(saved.cfg), cfg_dict, ignore=checkpoint.EXTENSIBLE)
     if diff:
         raise UsageError(
             f"--resume {out}: these settings differ from the run's config.json (run != given): "
-            f"{'; '.join(diff[:5])}; drop them to resume, or start a new run with --out"
+            f"{'; '.join(diff[:5])}; drop them to resume (only --generations may change: it extends "
+            "the run), or start a new run with --out"
         )
     if saved.seed != seed:
         raise UsageError(f"--resume {out}: the run has seed {saved.seed}, not {seed}; drop --seed")
     return saved.meta
+
+
+def saved_generations(out: Path) -> int:
+    """ga.generations of the run's config.json."""
+    return int(json.loads((Path(out) / "config.json").read_text())["ga"]["generations"])
 
 
 def run(
@@ -343,12 +349,23 @@ def run(
     if resume:
         meta = _check_resumable(out, cfg_dict, seed)
         ck = checkpoint.latest(out, fresh, cfg_dict, seed, vers, warn=log)
+        if ck is not None and ck.generation > cfg.ga.generations:
+            raise UsageError(
+                f"--resume {out}: the run is at generation {ck.generation}, past --generations "
+                f"{cfg.ga.generations}; a run can be extended, not shortened below what it has done"
+            )
         done = ck is not None and ck.generation >= cfg.ga.generations
         if meta.get("finished") and done and (out / "summary.json").is_file():
             log(f"{out} holds a finished run (generation {ck.generation}); nothing to resume")
             return RunResult(out, json.loads((out / "summary.json").read_text()))
         checkpoint.remove_temporaries(out)
         at = ck.generation if ck else 0
+        was = saved_generations(out)
+        if was != cfg.ga.generations:
+            verb = "extending" if cfg.ga.generations > was else "shortening"
+            log(f"{verb} {out} from {was} to {cfg.ga.generations} generations")
+            meta.setdefault("extended", []).append({"from": was, "to": cfg.ga.generations, "time": now()})
+            checkpoint.atomic_write_text(out / "config.json", json.dumps(cfg_dict, indent=2) + "\n")
         meta.setdefault("resumes", []).append({"generation": at, "argv": argv, "time": now()})
         meta.pop("finished", None)
     else:
@@ -435,10 +452,10 @@ def run(
 
     an = analysis.Analyser(world, cfg)
     log(
-        f"choosing the champion: the best-so-far genome and the last generation's best "
+        f"choosing the champion: the best-so-far genomes and the last generation's best "
         f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"
     )
-    champion = choose_champion(an, cfg, seed, state)
+    champion = choose_champion(an, cfg, seed, state, _read_history(out / HISTORY_FILE, before=2**31 - 1))
     best = champion.pop("genome")
     best_fit, best_gen = champion["fitness"], champion["generation"]
     checkpoint.atomic_write(

@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume",
         metavar="RUN_DIR",
         default=None,
-        help="continue the run in RUN_DIR from its newest checkpoint (its own config and seed)",
+        help="continue the run in RUN_DIR from its newest checkpoint (its own config and seed); "
+        "with --generations N, extend it to N generations",
     )
     p.add_argument(
         "--checkpoint-every",

@@ -135,12 +135,12 @@ def test_a_checkpoint_of_another_config_says_what_differs(tmp_path, blocks, ctx)
     template, cfg_dict, seed, vers = ctx
     other = json.loads(json.dumps(cfg_dict))
     other["ga"]["mutation_std"] = 0.2
-    other["rollout"]["aggregate"] = "min"
+    other["rollout"]["aggregate"] = "q25"
     path = checkpoint.save(tmp_path, s1, rows1, runner.METRIC_FIELDS, other, seed, vers)
     with pytest.raises(CheckpointError, match="another config") as e:
         checkpoint.load(path, template, cfg_dict, seed, vers)
     assert "ga.mutation_std: 0.2 != 0.05" in str(e.value)
-    assert 'rollout.aggregate: "min" != "mean"' in str(e.value)
+    assert 'rollout.aggregate: "q25" != "min"' in str(e.value)
 
 
 @pytest.mark.parametrize("package", ["quadstep", "jax", "evosax", "mujoco-mjx"])

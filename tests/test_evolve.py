@@ -94,6 +94,9 @@ def test_a_tiny_run_raises_the_best_fitness(tiny_world, shardings):
             "ga.mutation_std": 0.1,
             "rollout.n_starts": 2,
             "rollout.episode_seconds": 3.0,
+            # 3 s episodes never reach the goal; with the default "min" the worst of two
+            # starts moves too little in 8 generations of 24 for a 5% margin
+            "rollout.aggregate": "mean",
         },
     )
     batch, rep = shardings

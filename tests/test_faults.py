@@ -435,6 +435,32 @@ def test_killed_runs_resume_to_the_uninterrupted_result(interrupted):
     _assert_same_run(out, ref.wait(), GENERATIONS)
 
 
+def test_a_finished_run_extended_with_more_generations_is_the_longer_run(interrupted, tmp_path, cache_dir):
+    """--resume RUN --generations N: a run of 7 generations (its last block half masked),
+    extended to 12, ends bit for bit as the run started with 12."""
+    _, _, ref = interrupted
+    out = tmp_path / "run"
+    short = [*tiny(7), "--out", str(out)]
+    p = _launch(short, cache_dir, tmp_path / "short.txt")
+    assert p.wait(timeout=600) == 0, (tmp_path / "short.txt").read_text()[-2000:]
+    p = _launch(
+        ["--resume", str(out), "--generations", str(GENERATIONS), *OPTIONS], cache_dir, tmp_path / "x.txt"
+    )
+    p.wait(timeout=600)
+    log = (tmp_path / "x.txt").read_text()
+    assert p.returncode == 0, log[-2000:]
+    assert f"extending {out} from 7 to {GENERATIONS} generations" in log
+    assert json.loads((out / "config.json").read_text())["ga"]["generations"] == GENERATIONS
+    _assert_same_run(out, ref.wait(), GENERATIONS)
+    # and it cannot be shortened again, nor resumed with another setting
+    p = _launch(["--resume", str(out), "--generations", "4"], cache_dir, tmp_path / "y.txt")
+    assert p.wait(timeout=600) == 2
+    assert "extended, not shortened" in (tmp_path / "y.txt").read_text()
+    p = _launch(["--resume", str(out), "--set", "ga.mutation_std=0.1"], cache_dir, tmp_path / "z.txt")
+    assert p.wait(timeout=600) == 2
+    assert "ga.mutation_std" in (tmp_path / "z.txt").read_text()
+
+
 @pytest.mark.slow
 def test_many_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir):
     """Eight SIGKILLs at seeded random moments of a 30-generation run: seven at start-up

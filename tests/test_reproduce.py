@@ -29,7 +29,7 @@ def reproduced(tiny_run, cache_dir, tmp_path_factory):
 
 def test_writes_the_table_and_the_figures(reproduced):
     out, p = reproduced
-    for name in ("results.csv", "results.md", "fig2_paths.png", "fig3_joint2.png", "config.json"):
+    for name in ("results.csv", "results.md", "fig2_paths.png", "fig3_joint2.png"):
         assert (out / name).is_file(), name
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert len(rows) == 1 and rows[0]["seed"] == "3"
@@ -61,3 +61,19 @@ def test_bad_seeds_are_refused(bad, tmp_path):
 
     with pytest.raises(ValueError):
         reproduce.parse_seeds(bad)
+
+
+def test_a_finished_seed_is_kept_extended_or_refused_by_its_config(tiny_run):
+    from quadstep import config, reproduce
+
+    run_dir = tiny_run[0]
+    cfg = config.load(run_dir / "config.json")
+    assert reproduce.plan_seed(cfg, run_dir, force=False) == "keep"
+    assert reproduce.plan_seed(cfg, run_dir, force=True) == "train"
+    longer = config.replace(cfg, {"ga.generations": cfg.ga.generations + 5})
+    assert reproduce.plan_seed(longer, run_dir, force=False) == "extend"
+    shorter = config.replace(cfg, {"ga.generations": 1})
+    with pytest.raises(ValueError, match="more than the 1 asked"):
+        reproduce.plan_seed(shorter, run_dir, force=False)
+    with pytest.raises(ValueError, match="another config .*ga.population"):
+        reproduce.plan_seed(config.default_config(), run_dir, force=False)
