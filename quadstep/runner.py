@@ -470,7 +470,7 @@ def run(
         ),
     )
     meta.update(
-        run_s=round(run_s, 2),
+        run_s=round(run_s + (meta.get("run_s", 0.0) if resume else 0.0), 2),  # a resumed run: both parts
         generations=cfg.ga.generations,
         median_env_steps_per_s=round(float(np.median([r["env_steps_per_s"] for r in metrics]))),
     )

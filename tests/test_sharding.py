@@ -43,8 +43,10 @@ def test_sharded_generations_equal_one_device(sharded_and_single):
     # (~1e-7 relative per step); a gait amplifies that over 1500 steps of contact
     # physics to ~1e-4 in a fitness.  What must not change is what evolution
     # does with them: the same genomes selected, checked below bit for bit.
-    for f in ("best", "mean", "std", "best_ever", "best_final_distance"):
+    for f in ("best", "mean", "best_ever", "best_final_distance"):
         np.testing.assert_allclose(getattr(m2, f), getattr(m1, f), rtol=2e-3, err_msg=f)
+    # the spread of 8 genomes' scores moves with any one of them: compare it on the scale of the scores
+    np.testing.assert_allclose(m2.std, m1.std, atol=2e-3 * float(np.abs(m1.mean).max()), err_msg="std")
     for f in ("best_reached", "reached", "fallen", "unstable"):
         np.testing.assert_array_equal(getattr(m2, f), getattr(m1, f), err_msg=f)
     np.testing.assert_allclose(np.asarray(s2.best_genome), np.asarray(s1.best_genome), rtol=1e-6)

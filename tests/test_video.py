@@ -117,7 +117,8 @@ def test_captions_only_touch_the_corner(tiny_world, passive_episode):
     assert np.abs(cap[:12, :60].astype(int) - plain[:12, :60]).sum() > 0
     assert np.array_equal(cap[48:], plain[48:])
     caps = video.captions_for(tiny_world, np.tile(q, (3, 1)), 0.5)
-    assert caps[2].startswith("t  1.00 s   goal 1.60 m")
+    # the passive body stays where it started: the distance to the goal is the course's
+    assert caps[2].startswith(f"t  1.00 s   goal {tiny_world.start_distance:.2f} m")
 
 
 @pytest.mark.parametrize(
