@@ -107,6 +107,6 @@ def test_a_tiny_run_raises_the_best_fitness(tiny_world, shardings):
     s, m = _run(ev, mx, rep, 2)
     # a later generation found a genome that beat generation 0's best on its own starts
     # (3 s episodes barely leave the start: the margin is small; the 10-seed reproduction
-    # in docs/results.md shows the real rise, mean E 110 -> 210 over 90 generations)
+    # in docs/results.md shows the real rise, the population mean E 72-88 -> 194-237 over 90 generations)
     assert m.best_ever[-1] > m.best[0], m.best
     assert int(s.best_generation) > 0, int(s.best_generation)
