@@ -151,8 +151,8 @@ def train_seed(cfg, seed: int, run_dir: Path, n_devices: int | None, plan: str) 
     return wall
 
 
-def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object]:
-    """The table row of a finished run, and its held-out MJX evaluation (for figures)."""
+def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object, object]:
+    """The table row of a finished run, its held-out MJX evaluation and its world (for figures)."""
     import numpy as np
 
     from quadstep import evaluate, plots, success
@@ -195,7 +195,7 @@ def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object]:
     except FileNotFoundError:
         meta = json.loads((run_dir / "run.json").read_text())
         row["wall_s"] = meta.get("compile_s", 0) + meta.get("run_s", 0)
-    return row, held
+    return row, held, run.world
 
 
 def first_success_generation(run, an, starts) -> int | None:
@@ -332,12 +332,9 @@ def main(argv: list[str] | None = None) -> int:
         if not finished(d):
             print(f"seed {seed}: no finished run in {d}; left out of the table")
             continue
-        row, held = judge_seed(d, native_too=not args.no_native)
+        row, held, worlds[seed] = judge_seed(d, native_too=not args.no_native)
         rows.append(row)
         helds[seed] = held
-        from quadstep import evaluate
-
-        worlds[seed] = evaluate.load(d).world
         print(
             f"seed {seed}: success {row['success_mjx']:.0%} (native {fmt(row['success_native'])}), "
             f"first success at generation {fmt(row['first_success_generation'])}, wall {fmt(row['wall_s'])} s"
