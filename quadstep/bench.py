@@ -125,7 +125,7 @@ def _floats(text: str, what: str) -> list[float]:
 
 def resolve(args):
     """(config, scaling populations, scaling seconds) from the arguments."""
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
 
     cfg = config_mod.default_config()
     upd = {"ga.generations_per_call": 1}
@@ -210,8 +210,8 @@ class MJXGeneration:
     def __init__(self, world, cfg, n_devices: int | None):
         import jax
 
-        from quadstep import evolve
         from quadstep._mjx import mjx
+        from quadstep.core import evolve
 
         batch, rep = devices.batch_shardings(n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
@@ -288,7 +288,7 @@ def measure(items: list[Timed], repeats: int) -> list[dict]:
 def prepare_mjx(world, cfg, n_devices: int | None) -> Timed:
     import jax
 
-    from quadstep import rollout
+    from quadstep.core import rollout
 
     gen = MJXGeneration(world, cfg, n_devices)
 
@@ -310,7 +310,7 @@ def _population(world, cfg):
     import jax
     import jax.numpy as jnp
 
-    from quadstep import ann, rollout
+    from quadstep.core import ann, rollout
 
     p, k = cfg.ga.population, cfg.rollout.n_starts
     genomes = ann.sample(cfg.ann, jax.random.key(0), p)
@@ -321,7 +321,7 @@ def _population(world, cfg):
 
 
 def prepare_native(world, cfg, nthread: int) -> Timed:
-    from quadstep import native, rollout
+    from quadstep.core import native, rollout
 
     flat_g, flat_s = _population(world, cfg)
     nat = native.Native(world, cfg, len(flat_g), nthread=nthread)
@@ -339,8 +339,8 @@ def prepare_physics(world, cfg, n_devices: int | None, nthread: int) -> list[Tim
     import jax
     import mujoco.batch
 
-    from quadstep import rollout
     from quadstep._mjx import mjx
+    from quadstep.core import rollout
 
     _, starts = _population(world, cfg)
     n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
@@ -416,9 +416,9 @@ def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int) -> dict:
 def compile_probe(args) -> int:
     """--compile-probe: read a config as JSON on stdin, compile its training step, print timings."""
     t0 = time.perf_counter()
-    from quadstep import config as config_mod
-    from quadstep import runner
-    from quadstep import world as world_mod
+    from quadstep.core import config as config_mod
+    from quadstep.core import world as world_mod
+    from quadstep.runs import runner
 
     runner.enable_compilation_cache(args.cache_dir)
     cfg = config_mod.from_dict(json.loads(sys.stdin.read()))
@@ -543,9 +543,9 @@ def tuning(args, log=print) -> dict:
     """``--tuning``: every setting of ``TUNING``: speed (MJX and native, side by side) and quality."""
     import jax
 
-    from quadstep import analysis, native, rollout, success
-    from quadstep import config as config_mod
-    from quadstep import world as world_mod
+    from quadstep.core import analysis, native, rollout, success
+    from quadstep.core import config as config_mod
+    from quadstep.core import world as world_mod
 
     base, _, _ = resolve(args)
     genome, source = _genome(args, base)
@@ -639,7 +639,7 @@ def tuning(args, log=print) -> dict:
 
 def _genome(args, cfg):
     """(genome, description): --genome FILE (a run's best.npz) or the prior mean."""
-    from quadstep import ann
+    from quadstep.core import ann
 
     if not args.genome:
         return np.asarray(
@@ -687,9 +687,10 @@ def _row_line(label: str, r: dict) -> str:
 def run(args, log=print) -> dict:
     import jax
 
-    from quadstep import config as config_mod
-    from quadstep import rollout, runner
-    from quadstep import world as world_mod
+    from quadstep.core import config as config_mod
+    from quadstep.core import rollout
+    from quadstep.core import world as world_mod
+    from quadstep.runs import runner
 
     cfg, pops, secs = resolve(args)
     tmp = None
@@ -801,8 +802,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.compile_probe:
         return compile_probe(args)
-    from quadstep.config import ConfigError
-    from quadstep.world import WorldError
+    from quadstep.core.config import ConfigError
+    from quadstep.core.world import WorldError
 
     try:
         res = tuning(args) if args.tuning else run(args)

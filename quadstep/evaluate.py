@@ -74,7 +74,7 @@ class Run:
         """The MJX ``analysis.Analyser`` of this run's config, built once (its rollout compiles
         at the first episode, or loads from the compilation cache)."""
         if self._analyser is None:
-            from quadstep import analysis
+            from quadstep.core import analysis
 
             self._analyser = analysis.Analyser(self.world, self.cfg)
         return self._analyser
@@ -133,8 +133,8 @@ def read_genome(path: str | Path, n_genes: int) -> np.ndarray:
 def load(run_dir: str | Path, genome: str | Path | None = None, overrides: list[str] | tuple = ()) -> Run:
     """Load a run directory: its config (``overrides``: 'section.field=value' on top), seed,
     world, and the genome (best.npz, or the ``genome`` file)."""
-    from quadstep import config as config_mod
-    from quadstep import world as world_mod
+    from quadstep.core import config as config_mod
+    from quadstep.core import world as world_mod
 
     d = Path(run_dir)
     if not d.is_dir():
@@ -195,13 +195,13 @@ class Episode:
 
     @property
     def success(self) -> bool:
-        from quadstep import success
+        from quadstep.core import success
 
         return bool(success.episode_success(self.summary))
 
     def figures(self) -> dict:
         """What the command prints, as a dict (episode.json)."""
-        from quadstep import success
+        from quadstep.core import success
 
         s, dt = self.summary, self.dt
         to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
@@ -231,7 +231,7 @@ class Episode:
 
 def starts_of(run: Run, which: str = "heldout"):
     """The seed's starts: its held-out ones, or those of the generation that scored the best."""
-    from quadstep import evolve, rollout
+    from quadstep.core import evolve, rollout
 
     keys = evolve.run_keys(run.seed)
     if which == "heldout":
@@ -264,7 +264,7 @@ def episode(
 
     import jax
 
-    from quadstep import analysis
+    from quadstep.core import analysis
 
     if engine not in ENGINES:
         raise EvaluateError(f"--engine {engine!r}: choose one of {', '.join(ENGINES)}")
@@ -288,7 +288,7 @@ def episode(
             analyser = run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg)
         ev = analyser.evaluate(run.genome, one)
     else:
-        from quadstep import native
+        from quadstep.core import native
 
         ev = native.evaluate(run.world, run.cfg, run.genome, one, record=True)
     took = time.perf_counter() - t0
@@ -307,7 +307,7 @@ def episode(
 
 def write_plots(ep: Episode, out: str | Path) -> list[Path]:
     """The episode's plots (path, joint2, cpg, gait, torso PNGs) in out."""
-    from quadstep import plots
+    from quadstep.viz import plots
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -328,7 +328,7 @@ def write_plots(ep: Episode, out: str | Path) -> list[Path]:
 
 def write_video(ep: Episode, path: str | Path, cfg=None) -> Path:
     """Film the episode to path (.mp4 or .gif); cfg: a ``video.VideoConfig`` (default the run's)."""
-    from quadstep import video
+    from quadstep.viz import video
 
     return video.episode_video(
         ep.run.world,
@@ -419,8 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from quadstep import progress
-    from quadstep.runner import default_cache_dir, enable_compilation_cache
+    from quadstep.runs import progress
+    from quadstep.runs.runner import default_cache_dir, enable_compilation_cache
 
     say = (lambda *_: None) if args.quiet else (lambda s: print(s, flush=True))
     try:
@@ -447,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "episode.json").write_text(json.dumps(fig, indent=2) + "\n")
     if not args.no_plots:
         write_plots(ep, out)
-    from quadstep import video
+    from quadstep.viz import video
 
     for suffix, wanted in ((".mp4", not args.no_video), (".gif", args.gif)):
         if not wanted:

@@ -98,8 +98,8 @@ def plan_seed(cfg, run_dir: Path, force: bool) -> str:
     """What to do with a seed's directory: "train" (nothing finished there, or --force),
     "keep" (a finished run of this config), "extend" (a finished run of this config
     with fewer generations).  ValueError if it holds a run of another config."""
-    from quadstep import checkpoint
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
+    from quadstep.runs import checkpoint
 
     if force or not finished(run_dir):
         return "train"
@@ -126,7 +126,7 @@ def train_seed(cfg, seed: int, run_dir: Path, n_devices: int | None, plan: str) 
     An extended run continues from its last checkpoint (``--resume --generations``): bit
     for bit the run that was started with the longer setting, and its wall time is the
     sum of both parts."""
-    from quadstep import progress, runner
+    from quadstep.runs import progress, runner
 
     if plan == "keep":
         print(f"seed {seed}: {run_dir} already holds this finished run; keeping it (--force retrains)")
@@ -155,7 +155,9 @@ def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object, object]:
     """The table row of a finished run, its held-out MJX evaluation and its world (for figures)."""
     import numpy as np
 
-    from quadstep import evaluate, plots, success
+    from quadstep import evaluate
+    from quadstep.core import success
+    from quadstep.viz import plots
 
     run = evaluate.load(run_dir)
     an = run.analyser()
@@ -170,7 +172,7 @@ def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object, object]:
         "best_fitness": float(run.best.get("fitness", float("nan"))),
     }
     if native_too:
-        from quadstep import native
+        from quadstep.core import native
 
         nat = native.evaluate(run.world, run.cfg, run.genome, starts)
         row["success_native"] = float(success.episode_success(nat.summary).mean())
@@ -263,7 +265,7 @@ def write_figures(rows: list[dict], helds: dict, worlds: dict, out: Path) -> Non
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from quadstep import plots
+    from quadstep.viz import plots
 
     seeds = [r["seed"] for r in rows]
     world = worlds[seeds[0]]
@@ -302,9 +304,9 @@ def write_figures(rows: list[dict], helds: dict, worlds: dict, out: Path) -> Non
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     devices.configure_host_devices()
-    from quadstep import config as config_mod
-    from quadstep import runner
-    from quadstep.world import WorldError
+    from quadstep.core import config as config_mod
+    from quadstep.core.world import WorldError
+    from quadstep.runs import runner
 
     try:
         seeds = parse_seeds(args.seeds)

@@ -18,9 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-from quadstep import devices, progress
-from quadstep.checkpoint import CheckpointError
-from quadstep.runner import (
+from quadstep import devices
+from quadstep.runs import progress
+from quadstep.runs.checkpoint import CheckpointError
+from quadstep.runs.runner import (
     Interrupted,
     UsageError,
     default_cache_dir,
@@ -45,7 +46,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from quadstep.config import default_config
+    from quadstep.core.config import default_config
 
     d = default_config()
     p = argparse.ArgumentParser(
@@ -138,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_config(args, base=None):
     """The config of args: --config (or ``base``, or the defaults), then the flags, then --set."""
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
 
     if args.config:
         cfg = config_mod.load(args.config)
@@ -165,8 +166,8 @@ def one_line(text: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from quadstep import config as config_mod
-    from quadstep.world import WorldError
+    from quadstep.core import config as config_mod
+    from quadstep.core.world import WorldError
 
     if args.list_keys:
         d = config_mod.to_dict(config_mod.default_config())

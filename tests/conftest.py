@@ -24,7 +24,7 @@ def cache_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_cfg():
-    from quadstep import config
+    from quadstep.core import config
 
     return config.replace(
         config.default_config(),
@@ -42,7 +42,7 @@ def tiny_cfg():
 
 @pytest.fixture(scope="session")
 def tiny_world(tiny_cfg):
-    from quadstep import world
+    from quadstep.core import world
 
     return world.load(tiny_cfg.world)
 
@@ -59,8 +59,8 @@ def tiny_evolver(tiny_world, tiny_cfg, shardings):
     """(evolver, mx) for seed 0 on 2 devices."""
     import jax
 
-    from quadstep import evolve
     from quadstep._mjx import mjx
+    from quadstep.core import evolve
 
     batch, rep = shardings
     ev = evolve.Evolver(tiny_world, tiny_cfg, seed=0, sharding=batch, replicated=rep)
@@ -71,7 +71,7 @@ def tiny_evolver(tiny_world, tiny_cfg, shardings):
 @pytest.fixture(scope="session")
 def tiny_analyser(tiny_world, tiny_cfg):
     """The MJX analysis path (record=True) for tiny_cfg, 4 starts, compiled once."""
-    from quadstep import analysis
+    from quadstep.core import analysis
 
     return analysis.Analyser(tiny_world, tiny_cfg, n=4)
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import ann
+from quadstep.core import ann
 
 CFG = ann.ANNConfig()
 

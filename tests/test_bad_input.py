@@ -17,7 +17,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from quadstep import checkpoint, config, runner, train
+from quadstep import train
+from quadstep.core import config
+from quadstep.runs import checkpoint, runner
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [

@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import checkpoint, config, runner
-from quadstep.checkpoint import CheckpointError
+from quadstep.core import config
+from quadstep.runs import checkpoint, runner
+from quadstep.runs.checkpoint import CheckpointError
 
 
 def _rows(m, n0=0):

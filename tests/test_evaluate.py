@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from quadstep import evaluate, video
+from quadstep import evaluate
+from quadstep.viz import video
 
 PLOTS = ("path.png", "joint2.png", "cpg.png", "gait.png", "torso.png")
 
@@ -78,7 +79,7 @@ def test_native_engine_runs_the_same_gait(evaluated, cache_dir):
 
 
 def test_a_genome_file_replaces_the_best(tiny_run, tmp_path):
-    from quadstep import ann, config
+    from quadstep.core import ann, config
 
     n = config.default_config().ann.n_genes
     g = np.asarray(ann.prior_mean(config.default_config().ann), np.float32)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import config, evolve, rollout
+from quadstep.core import config, evolve, rollout
 
 
 def _run(ev, mx, rep, n_blocks):

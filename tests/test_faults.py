@@ -22,8 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import ann, checkpoint
 from quadstep._mjx import mjx
+from quadstep.core import ann
+from quadstep.runs import checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -125,7 +126,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadstep import checkpoint
+from quadstep.runs import checkpoint
 
 target, atomic = Path(sys.argv[1]), sys.argv[2] == "atomic"
 big = np.arange(3_000_000, dtype=np.float32)  # 12 MB: a write takes a while
@@ -186,7 +187,7 @@ def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
 def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
     """What Ctrl-C does between blocks: noted, not raised; a second one raises at once;
     the handlers are restored afterwards.  SIGTERM is treated alike (exit 143)."""
-    from quadstep import runner
+    from quadstep.runs import runner
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with runner._deferred_signals() as caught:

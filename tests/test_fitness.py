@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import fitness
+from quadstep.core import fitness
 
 CFG = fitness.FitnessConfig()
 

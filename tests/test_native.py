@@ -7,9 +7,9 @@ import mujoco.batch
 import numpy as np
 import pytest
 
-from quadstep import ann, native, rollout
-from quadstep import world as world_mod
 from quadstep._mjx import mjx
+from quadstep.core import ann, native, rollout
+from quadstep.core import world as world_mod
 
 T_OPEN = 100
 

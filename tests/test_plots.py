@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from quadstep import constants as C
-from quadstep import plots
+from quadstep.viz import plots
 
 
 def test_phase_lags_of_known_oscillations_are_recovered():
@@ -28,7 +28,7 @@ def test_the_cpg_network_alone_runs_the_crawl_the_plot_marks():
     import jax
     import jax.numpy as jnp
 
-    from quadstep import cpg
+    from quadstep.core import cpg
 
     cfg = cpg.CPGConfig()
     feed, b = jnp.full(8, -1.0), jnp.full(8, 4.5)
@@ -62,7 +62,7 @@ def test_pitch_is_nose_up_positive():
 @pytest.fixture(scope="module")
 def prior_episode(tiny_analyser, tiny_cfg):
     """The prior genome (a crawl from generation 0) from held-out start 0, on MJX."""
-    from quadstep import ann
+    from quadstep.core import ann
 
     ev = tiny_analyser.evaluate(ann.prior_mean(tiny_cfg.ann), tiny_analyser.heldout_starts(0))
     return ev.summary, ev.trajectory

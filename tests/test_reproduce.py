@@ -64,7 +64,8 @@ def test_bad_seeds_are_refused(bad, tmp_path):
 
 
 def test_a_finished_seed_is_kept_extended_or_refused_by_its_config(tiny_run):
-    from quadstep import config, reproduce
+    from quadstep import reproduce
+    from quadstep.core import config
 
     run_dir = tiny_run[0]
     cfg = config.load(run_dir / "config.json")

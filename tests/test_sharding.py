@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep import evolve
 from quadstep._mjx import mjx
+from quadstep.core import evolve
 
 
 def _two_blocks(ev, mx, put):

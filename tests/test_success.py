@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from quadstep import success
+from quadstep.core import success
 
 STEP_X, R_FOOT, GOAL = 0.6, 0.02, np.array([1.2, 0.0])
 KW = dict(goal_xy=GOAL, goal_radius=0.25, step_x=STEP_X, foot_radius=R_FOOT, min_up_z=0.5)

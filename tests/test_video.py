@@ -10,7 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from quadstep import config, video
+from quadstep.core import config
+from quadstep.viz import video
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = video.VideoConfig(width=160, height=96, gif_scale=0.5, tail_seconds=0.2)
@@ -147,7 +148,7 @@ def test_without_an_opengl_context_the_error_says_to_use_egl():
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
     env["MUJOCO_GL"] = "glfw"  # needs a display, which there is none of
     code = (
-        "from quadstep import world, video\n"
+        "from quadstep.core import world\nfrom quadstep.viz import video\n"
         "w = world.load()\n"
         "try:\n"
         "    next(video.render(w, w.model.qpos0[None]))\n"

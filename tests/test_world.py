@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadstep import constants as C
-from quadstep import world
+from quadstep.core import world
 
 
 @pytest.fixture(scope="module")

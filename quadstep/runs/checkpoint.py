@@ -224,7 +224,7 @@ def listing(run_dir: str | Path) -> list[tuple[int, Path]]:
 def train_key_data(seed: int) -> list[int]:
     import jax
 
-    from quadstep import evolve
+    from quadstep.core import evolve
 
     return np.asarray(jax.random.key_data(evolve.run_keys(seed).train)).tolist()
 

@@ -20,9 +20,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadstep import ann, cpg
 from quadstep import constants as C
-from quadstep.world import World
+from quadstep.core import ann, cpg
+from quadstep.core.world import World
 
 
 class Observation(NamedTuple):

@@ -38,10 +38,10 @@ from evosax.algorithms.population_based.base import (
 )
 from flax import struct
 
-from quadstep import ann, rollout
+from quadstep.core import ann, rollout
 
 if TYPE_CHECKING:
-    from quadstep.config import Config
+    from quadstep.core.config import Config
 
 
 @dataclass(frozen=True)

@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadstep import evolve, rollout, success
+from quadstep.core import evolve, rollout, success
 
 if TYPE_CHECKING:
-    from quadstep.config import Config
-    from quadstep.world import World
+    from quadstep.core.config import Config
+    from quadstep.core.world import World
 
 
 class Evaluation(NamedTuple):

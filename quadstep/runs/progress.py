@@ -233,7 +233,7 @@ def config_text(cfg, default=None, width: int = 100) -> str:
     import dataclasses
     import json
 
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
 
     default = default or config_mod.default_config()
     lines = ["config (* differs from the default):"]

@@ -34,13 +34,13 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from quadstep import ann, controller, cpg, rollout
 from quadstep._mjx import mjx
+from quadstep.core import ann, controller, cpg, rollout
 
 if TYPE_CHECKING:
-    from quadstep.analysis import Evaluation
-    from quadstep.config import Config
-    from quadstep.world import World
+    from quadstep.core.analysis import Evaluation
+    from quadstep.core.config import Config
+    from quadstep.core.world import World
 
 _STATE = ("qpos", "qvel", "qacc_warmstart", "time")
 """State fields saved before each step, to put back where a step is discarded."""
@@ -238,7 +238,7 @@ def evaluate(
       (P, K, T, ...), or None without ``record``.  Each call builds a new batch
       and compiles the controller step (seconds); use ``Native`` to repeat.
     """
-    from quadstep.analysis import Evaluation
+    from quadstep.core.analysis import Evaluation
 
     g = np.asarray(genome_or_genomes, np.float32)
     single = g.ndim == 1

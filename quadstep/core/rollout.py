@@ -20,13 +20,13 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-from quadstep import ann, controller, cpg, fitness
 from quadstep import constants as C
 from quadstep._mjx import mjx
-from quadstep.world import World
+from quadstep.core import ann, controller, cpg, fitness
+from quadstep.core.world import World
 
 if TYPE_CHECKING:
-    from quadstep.config import Config
+    from quadstep.core.config import Config
 
 
 @dataclass(frozen=True)

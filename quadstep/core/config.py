@@ -16,14 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from quadstep.ann import ANNConfig
-from quadstep.cpg import CPGConfig
-from quadstep.evolve import GAConfig
-from quadstep.fitness import FitnessConfig
-from quadstep.rollout import RolloutConfig
-from quadstep.success import SuccessConfig
-from quadstep.video import VideoConfig
-from quadstep.world import WorldConfig
+from quadstep.core.ann import ANNConfig
+from quadstep.core.cpg import CPGConfig
+from quadstep.core.evolve import GAConfig
+from quadstep.core.fitness import FitnessConfig
+from quadstep.core.rollout import RolloutConfig
+from quadstep.core.success import SuccessConfig
+from quadstep.core.world import WorldConfig
+from quadstep.viz.video import VideoConfig
 
 
 class ConfigError(ValueError):
@@ -154,8 +154,8 @@ def save(cfg: Config, path: str | Path) -> None:
 
 def validate(cfg: Config) -> None:
     """Raise ConfigError for any value that cannot make a run."""
-    from quadstep import world as world_mod
-    from quadstep.evolve import STRATEGIES, make_strategy
+    from quadstep.core import world as world_mod
+    from quadstep.core.evolve import STRATEGIES, make_strategy
 
     try:
         world_mod.check(cfg.world)

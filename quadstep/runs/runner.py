@@ -32,7 +32,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from quadstep import __version__, checkpoint, devices, progress
+from quadstep import __version__, devices
+
+from quadstep.runs import checkpoint, progress
 
 RUN_FILES = (
     "config.json",
@@ -119,7 +121,7 @@ class SavedRun:
 
 def load_run(run_dir: str | Path) -> SavedRun:
     """Config and seed of the run in run_dir (config.json, run.json); UsageError if it holds none."""
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
 
     d = Path(run_dir)
     if not d.is_dir():
@@ -265,7 +267,7 @@ def _write_json(path: Path, obj) -> None:
 
 def _check_resumable(out: Path, cfg_dict: dict, seed: int) -> dict:
     """run.json of the run in out, after checking that it is this config and seed."""
-    from quadstep import config as config_mod
+    from quadstep.core import config as config_mod
 
     saved = load_run(out)
     diff = checkpoint.config_diff(config_mod.to_dict(saved.cfg), cfg_dict, ignore=checkpoint.EXTENSIBLE)
@@ -315,9 +317,9 @@ def run(
     import jax
     import numpy as np
 
-    from quadstep import config as config_mod
-    from quadstep import evolve, rollout
-    from quadstep import world as world_mod
+    from quadstep.core import config as config_mod
+    from quadstep.core import evolve, rollout
+    from quadstep.core import world as world_mod
     from quadstep._mjx import mjx
 
     config_mod.validate(cfg)
@@ -447,8 +449,8 @@ def run(
     run_s = time.perf_counter() - t_run
     meta.setdefault("compile_s", 0.0)
 
-    from quadstep import analysis
-    from quadstep.report import choose_champion, final_evaluation
+    from quadstep.core import analysis
+    from quadstep.runs.report import choose_champion, final_evaluation
 
     an = analysis.Analyser(world, cfg)
     log(

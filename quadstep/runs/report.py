@@ -30,7 +30,7 @@ def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
     """
     import numpy as np
 
-    from quadstep import evolve, rollout
+    from quadstep.core import evolve, rollout
 
     genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
     n_last = len(genomes)
@@ -95,9 +95,9 @@ def final_evaluation(
     import jax.numpy as jnp
     import numpy as np
 
-    from quadstep import analysis, rollout
-    from quadstep import plots as plots_mod
-    from quadstep import success as success_mod
+    from quadstep.core import analysis, rollout
+    from quadstep.viz import plots as plots_mod
+    from quadstep.core import success as success_mod
 
     an = analyser or analysis.Analyser(world, cfg)
     own = an.evaluate(best, an.training_starts(seed, best_gen))
@@ -167,7 +167,7 @@ def best_video(world, cfg, evaluation, i: int, path: Path) -> dict:
 
     import jax
 
-    from quadstep import video as video_mod
+    from quadstep.viz import video as video_mod
 
     t0 = time.perf_counter()
     summary = jax.tree.map(lambda x: x[i], evaluation.summary)

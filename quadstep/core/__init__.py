@@ -1,0 +1,1 @@
+"""The model core: world, CPG, ANN, controller, fitness, episodes, evolution, config, engines."""

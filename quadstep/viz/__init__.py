@@ -1,0 +1,1 @@
+"""Pictures of a run: plots (matplotlib) and videos (MuJoCo's offscreen renderer)."""
