@@ -420,7 +420,7 @@ def compile_probe(args) -> int:
     from quadstep.core import world as world_mod
     from quadstep.runs import runner
 
-    runner.enable_compilation_cache(args.cache_dir)
+    devices.enable_compilation_cache(args.cache_dir)
     cfg = config_mod.from_dict(json.loads(sys.stdin.read()))
     world = world_mod.load(cfg.world)
     t1 = time.perf_counter()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 
 def cpu_count() -> int:
@@ -72,3 +73,21 @@ def batch_shardings(n_devices: int | None = None):
         return None, None
     mesh = jax.make_mesh((n,), ("batch",), axis_types=(AxisType.Auto,), devices=devs[:n])
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+
+
+def enable_compilation_cache(path: str | None) -> None:
+    """JAX's persistent compilation cache, so a second run of the same shapes skips compiling."""
+    import jax
+
+    if not path:
+        return
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def default_cache_dir() -> str:
+    """$QUADSTEP_CACHE_DIR, or quadstep/jax under $XDG_CACHE_HOME (default ~/.cache)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return os.environ.get("QUADSTEP_CACHE_DIR", str(Path(base) / "quadstep" / "jax"))

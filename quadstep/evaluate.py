@@ -420,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep.runs import progress
-    from quadstep.runs.runner import default_cache_dir, enable_compilation_cache
+    from quadstep.devices import default_cache_dir, enable_compilation_cache
 
     say = (lambda *_: None) if args.quiet else (lambda s: print(s, flush=True))
     try:

@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, config_mod.ConfigError, WorldError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    runner.enable_compilation_cache(runner.default_cache_dir() if args.cache_dir is None else args.cache_dir)
+    devices.enable_compilation_cache(devices.default_cache_dir() if args.cache_dir is None else args.cache_dir)
     out = Path(args.out)
     if not args.table_only:
         try:

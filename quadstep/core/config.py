@@ -23,11 +23,8 @@ from quadstep.core.fitness import FitnessConfig
 from quadstep.core.rollout import RolloutConfig
 from quadstep.core.success import SuccessConfig
 from quadstep.core.world import WorldConfig
+from quadstep.errors import ConfigError
 from quadstep.viz.video import VideoConfig
-
-
-class ConfigError(ValueError):
-    """A config key or value is wrong; the message says what to do."""
 
 
 @dataclass(frozen=True)

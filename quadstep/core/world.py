@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from quadstep import constants as C
+from quadstep.errors import WorldError
 
 
 @dataclass(frozen=True)
@@ -60,10 +61,6 @@ class WorldConfig:
     solver: str = "newton"
     max_contacts: int = 0
     joint_limits: bool = True
-
-
-class WorldError(ValueError):
-    """The world cannot be built from this config or MJCF."""
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,8 @@ at any instant leaves the previous checkpoint or the new one, never a torn one.
 
 from __future__ import annotations
 
+from quadstep.errors import CheckpointError
+
 import contextlib
 import hashlib
 import json
@@ -45,8 +47,6 @@ VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax")
 """Package versions that must match for a resumed run to continue bit for bit."""
 
 
-class CheckpointError(ValueError):
-    """A checkpoint cannot be used (corrupt, truncated, another config or version)."""
 
 
 # ----------------------------------------------------------------------------- atomic files

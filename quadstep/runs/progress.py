@@ -18,6 +18,8 @@ keeps working.
 
 from __future__ import annotations
 
+from quadstep.errors import TensorBoardMissing
+
 import shutil
 import sys
 import textwrap
@@ -61,8 +63,6 @@ def bar_line(row: dict, total: int, steps_per_s: float, left_s: float, width: in
     return f"{head}|{'█' * fill}{'·' * (room - fill)}|{tail}"
 
 
-class TensorBoardMissing(RuntimeError):
-    """TensorBoard logging was asked for but the extra is not installed."""
 
 
 def _tb_writer_class():

@@ -178,25 +178,6 @@ def _deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
             signal.signal(s, h)
 
 
-def enable_compilation_cache(path: str | None) -> None:
-    """JAX's persistent compilation cache, so a second run of the same shapes skips compiling."""
-    import jax
-
-    if not path:
-        return
-    Path(path).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-
-
-def default_cache_dir() -> str:
-    import os
-
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return os.environ.get("QUADSTEP_CACHE_DIR", str(Path(base) / "quadstep" / "jax"))
-
-
 @dataclass
 class RunResult:
     out: Path

@@ -30,6 +30,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from quadstep.errors import VideoError
+
 
 @dataclass(frozen=True)
 class VideoConfig:
@@ -95,10 +97,6 @@ class VideoConfig:
             raise ValueError("video.fps and video.gif_fps must be > 0 and video.gif_scale in (0, 1]")
         if not (self.distance > 0 and self.smooth_seconds >= 0 and self.tail_seconds >= 0):
             raise ValueError("video.distance must be > 0, video.smooth_seconds and tail_seconds >= 0")
-
-
-class VideoError(RuntimeError):
-    """A video cannot be rendered here; the message says what to do."""
 
 
 def stride(fps: float, timestep: float) -> int:

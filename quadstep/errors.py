@@ -1,0 +1,70 @@
+"""The errors quadstep raises on purpose: one family, each message saying what to do.
+
+Every error below is a ``QuadstepError``; catch that to catch them all.  Library
+messages name Python arguments as ``name=value`` (``out=runs/demo``,
+``checkpoint_every=0``) and config fields by their dotted keys
+(``ga.population=1``); the command lines translate the arguments to their flags
+(``--out runs/demo``) with ``cli_message`` and print one ``error:`` line, exit
+code 2.  Each subclass is also the built-in error it refines (``ValueError``,
+``RuntimeError``), so ``except ValueError`` keeps working.
+
+Imports nothing heavy: ``import quadstep.errors`` costs no jax.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+
+
+class QuadstepError(Exception):
+    """Base of every error quadstep raises on purpose (bad input, a run that cannot go on)."""
+
+
+class ConfigError(QuadstepError, ValueError):
+    """A config key or value is wrong (``quadstep.core.config``)."""
+
+
+class WorldError(QuadstepError, ValueError):
+    """The MJCF world cannot be built from the config (``quadstep.core.world``)."""
+
+
+class CheckpointError(QuadstepError, ValueError):
+    """A checkpoint cannot be used: corrupt, truncated, of another config or version."""
+
+
+class RunError(QuadstepError, ValueError):
+    """A run directory, a genome file or an argument cannot be used as asked."""
+
+
+class VideoError(QuadstepError, RuntimeError):
+    """No video can be rendered (no OpenGL context, no encoder)."""
+
+
+class TensorBoardMissing(QuadstepError, RuntimeError):
+    """TensorBoard logging was asked for, but the ``tensorboard`` extra is not installed."""
+
+
+class BenchError(QuadstepError, ValueError):
+    """A benchmark setting cannot be measured (``quadstep.bench``)."""
+
+
+def one_line(text: str) -> str:
+    """A message of several lines (MuJoCo's XML errors) as one, the lines joined by '; '."""
+    msg = ""
+    for line in filter(None, (part.strip() for part in text.splitlines())):
+        msg += ("" if not msg else " " if msg.endswith(":") else "; ") + line
+    return msg
+
+
+def cli_message(error: BaseException, flags: Mapping[str, str]) -> str:
+    """The error's message for a command line: one line, ``name=`` arguments as their flags.
+
+    Args:
+      error: the exception.
+      flags: Python argument name -> flag, e.g. ``{"out": "--out", "n_devices": "--devices"}``.
+    """
+    msg = one_line(str(error))
+    for name, flag in flags.items():
+        msg = re.sub(rf"(?<![\w.-]){re.escape(name)}=", f"{flag} ", msg)
+    return msg
