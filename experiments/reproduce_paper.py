@@ -1,4 +1,4 @@
-"""Reproduce the paper's result over many seeds (see ``quadstep.reproduce``).
+"""Reproduce the paper's result over many seeds (see ``quadstep.studies.reproduction``).
 
 python experiments/reproduce_paper.py --seeds 0-9 --out runs/reproduce
 python experiments/reproduce_paper.py --config experiments/paper_plain.json --out runs/plain

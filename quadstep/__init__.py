@@ -1,19 +1,73 @@
 """quadstep: a four-legged creature learns, by evolution, to walk to a goal over a step.
 
 CPG (Matsuoka oscillators) + ANN (7-16-16 sigmoid) + GA (evosax), simulated in
-MuJoCo MJX; a whole generation is one compiled call.  Importing the package is
-cheap and does not import jax, so that ``quadstep.devices`` can still configure
-XLA's CPU devices first.
+MuJoCo MJX; a whole generation is one compiled call.  The public API::
+
+    import quadstep as qs
+
+    cfg = qs.default_config().replace(**{"ga.population": 64})   # a frozen qs.Config
+    run = qs.train(cfg, seed=0, out="runs/demo")                 # progress shown; a qs.Run
+    run.summary, run.metrics, run.best_genome                     # read from the run directory
+    ep = run.episode(start=0, engine="native")                    # one recorded qs.Episode
+    ep.plot_path(); ep.video("walk.mp4")
+    run = qs.load("runs/demo")                                    # any finished or interrupted run
+
+Importing quadstep is cheap and imports no jax: the names above load on first
+use.  Before jax loads, XLA must be told how many CPU devices to make (one per
+core, so that a generation is sharded over every core): ``qs.configure_devices()``
+does it, and the first use of a name that needs jax calls it if jax is not loaded
+yet.  Every error raised on purpose is a ``qs.QuadstepError``.
 
 On Linux without a display, MUJOCO_GL defaults to ``egl`` (offscreen rendering,
 Mesa's EGL on CPUs) for videos; it must be set before mujoco is imported, and
 importing quadstep first does that.  An explicit MUJOCO_GL is left alone.
+
+Layers: ``quadstep.core`` (world, CPG, ANN, controller, fitness, episodes,
+evolution, config, engines), ``quadstep.runs`` (the run directory, training,
+checkpoints, the final judgement, episodes, progress), ``quadstep.viz`` (plots,
+video), ``quadstep.studies`` (many runs) and ``quadstep.perf`` (benchmarks); the
+command lines are ``python -m quadstep.train | evaluate | bench | reproduce``.
 """
 
+import importlib as _importlib
 import os as _os
 import sys as _sys
 
 if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY") and "mujoco" not in _sys.modules:
     _os.environ.setdefault("MUJOCO_GL", "egl")
 
+from quadstep.devices import configure_host_devices as configure_devices  # noqa: E402
+from quadstep.errors import QuadstepError  # noqa: E402
+
 __version__ = "0.1.0"
+
+_LAZY = {
+    "Config": ("quadstep.core.config", "Config"),
+    "default_config": ("quadstep.core.config", "default_config"),
+    "config": ("quadstep.core.config", None),
+    "train": ("quadstep.runs.training", "train"),
+    "load": ("quadstep.runs.run", "load"),
+    "Run": ("quadstep.runs.run", "Run"),
+    "Episode": ("quadstep.runs.episode", "Episode"),
+    "Reporter": ("quadstep.runs.progress", "Reporter"),
+}
+"""Public name -> (module, attribute; None for the module itself), imported on first use."""
+
+__all__ = ["QuadstepError", "__version__", "configure_devices", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'quadstep' has no attribute {name!r}")
+    if "jax" not in _sys.modules:
+        configure_devices()  # one XLA device per core, while it can still be set
+    module, attr = _LAZY[name]
+    value = _importlib.import_module(module)
+    value = value if attr is None else getattr(value, attr)
+    if name != "train":  # quadstep.train is also a submodule (the command line); see train.py
+        globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

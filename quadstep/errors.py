@@ -49,6 +49,25 @@ class BenchError(QuadstepError, ValueError):
     """A benchmark setting cannot be measured (``quadstep.bench``)."""
 
 
+class Interrupted(QuadstepError):
+    """SIGINT or SIGTERM stopped a training run between blocks, after a checkpoint was written.
+
+    Attributes: out (the run directory), generation (the next one to run), total
+    (ga.generations), signum; ``exit_code`` is 128 + signum, as a shell reports it.
+    """
+
+    def __init__(self, out, generation: int, total: int, signum: int):
+        self.out, self.generation, self.total, self.signum = out, generation, total, signum
+        super().__init__(
+            f"interrupted at generation {generation}/{total}, checkpoint written; "
+            f"continue it with resume={out}"
+        )
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
 def one_line(text: str) -> str:
     """A message of several lines (MuJoCo's XML errors) as one, the lines joined by '; '."""
     msg = ""
@@ -66,5 +85,8 @@ def cli_message(error: BaseException, flags: Mapping[str, str]) -> str:
     """
     msg = one_line(str(error))
     for name, flag in flags.items():
-        msg = re.sub(rf"(?<![\w.-]){re.escape(name)}=", f"{flag} ", msg)
+        arg = rf"(?<![\w.-]){re.escape(name)}="
+        msg = re.sub(arg + r"True\b", flag, msg)  # overwrite=True -> --overwrite
+        msg = re.sub(arg + r"(?=[\s,;)]|$)", flag, msg)  # "choose another out=" -> "... --out"
+        msg = re.sub(arg, f"{flag} ", msg)  # out=runs/x -> --out runs/x
     return msg

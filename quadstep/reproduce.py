@@ -1,355 +1,54 @@
-"""Reproduce the paper's result over many seeds: does the evolved creature climb the step
-and reach the goal, seed after seed?
-
-    python experiments/reproduce_paper.py --seeds 0-9 --out runs/reproduce
-    python -m quadstep.reproduce ...   (the same)
-
-For each seed it trains with the given config (default: the package's default config),
-exactly as ``python -m quadstep.train --seed N --out OUT/seedN`` would, then judges the
-best genome from the seed's 32 held-out starts (a key training never used) in MJX and
-in native MuJoCo (float64 C engine, the same controller), finds the first generation
-whose best-so-far genome already succeeded, and reads the climbing order of the legs
-from the feet's first contacts with the step's top.  It writes
-
-  OUT/results.csv, OUT/results.md   one row per seed (see COLUMNS)
-  OUT/fig2_paths.png                every seed's best path from above, one picture
-  OUT/fig3_joint2.png               joint-2 angles, front vs hind legs, of the best seed
-  OUT/seedN/                        each seed's run directory
-
-A seed's training is skipped when OUT/seedN already holds a finished run of the same
-config (so a killed reproduction can be re-run with the same command), and extended
-when that run has fewer generations (``--resume --generations``: the same result as
-training it with the longer setting); a run of another config is refused;
-``--force`` retrains.
-"""
+"""``python -m quadstep.reproduce`` (= ``python experiments/reproduce_paper.py``): the paper's
+result over many seeds, as ``quadstep.studies.reproduction.reproduce`` makes it."""
 
 from __future__ import annotations
 
 import argparse
-import collections
-import csv
-import json
 import sys
-import time
 from pathlib import Path
 
-from quadstep import devices  # imports no jax
+from quadstep import _cli, devices
+from quadstep.errors import QuadstepError
 
-PAPER_ORDER = ("FR", "FL", "HR", "HL")
-"""The paper saw right-front, left-front, right-hind, left-hind."""
-
-COLUMNS = (
-    ("seed", "seed"),
-    ("success_mjx", "success (MJX, held-out)"),
-    ("success_native", "success (native MuJoCo)"),
-    ("succeeded", "≥ 80 %"),
-    ("first_success_generation", "first success (generation)"),
-    ("median_final_distance_m", "final distance (m, median)"),
-    ("best_fitness", "best fitness E"),
-    ("wall_s", "wall time (s)"),
-    ("climb_order", "climb order (most common)"),
-    ("paper_order_share", "paper's order share"),
-    ("front_hind_j2_ratio", "front/hind joint-2 amplitude"),
-)
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0-9' -> 0..9, '1,4,7' -> [1, 4, 7]."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-", 1)
-            seeds.extend(range(int(a), int(b) + 1))
-        elif part:
-            seeds.append(int(part))
-    if not seeds:
-        raise ValueError(f"--seeds {text!r}: give e.g. 0-9 or 1,4,7")
-    return seeds
+FLAGS = {"seeds": "--seeds", "out": "--out", "force": "--force"}
+"""reproduce()'s arguments as this command's flags (for its error messages)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python experiments/reproduce_paper.py",
-        description="Train N seeds and tabulate whether each evolved gait climbs the step to the goal.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    p = _cli.parser(
+        "python experiments/reproduce_paper.py",
+        "Train N seeds and tabulate whether each evolved gait climbs the step to the goal.",
     )
     p.add_argument("--seeds", default="0-9", help="seeds: a range 0-9 or a list 1,4,7")
     p.add_argument("--out", default="runs/reproduce", help="directory for the seeds' runs and the results")
-    p.add_argument("--config", default=None, help="JSON config to train with (default: the default config)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field (repeatable)")  # fmt: skip
+    _cli.add_config_options(p, config_help="JSON config to train with (default: the default config)")
     p.add_argument("--force", action="store_true", help="retrain seeds whose run already finished")
     p.add_argument("--no-native", action="store_true", help="skip the native-MuJoCo judgement")
     p.add_argument("--devices", type=int, default=0, help="devices to shard over (0: all)")
-    p.add_argument("--cache-dir", default=None, help="persistent compilation cache ('' disables)")
+    _cli.add_cache_option(p)
     p.add_argument("--table-only", action="store_true", help="only rebuild the table and figures from OUT")
     return p
-
-
-def finished(run_dir: Path) -> bool:
-    try:
-        return bool(json.loads((run_dir / "run.json").read_text()).get("finished"))
-    except (FileNotFoundError, json.JSONDecodeError):
-        return False
-
-
-def plan_seed(cfg, run_dir: Path, force: bool) -> str:
-    """What to do with a seed's directory: "train" (nothing finished there, or --force),
-    "keep" (a finished run of this config), "extend" (a finished run of this config
-    with fewer generations).  ValueError if it holds a run of another config."""
-    from quadstep.core import config as config_mod
-    from quadstep.runs import checkpoint
-
-    if force or not finished(run_dir):
-        return "train"
-    have = json.loads((run_dir / "config.json").read_text())
-    want = config_mod.to_dict(cfg)
-    diff = checkpoint.config_diff(have, want, ignore=checkpoint.EXTENSIBLE)
-    if diff:
-        raise ValueError(
-            f"{run_dir} holds a run of another config (run != asked): {'; '.join(diff[:4])}; "
-            "pass --force to retrain it, or another --out"
-        )
-    g_have, g_want = have["ga"]["generations"], want["ga"]["generations"]
-    if g_have > g_want:
-        raise ValueError(
-            f"{run_dir} ran {g_have} generations, more than the {g_want} asked; pass --force to "
-            "retrain it, or another --out"
-        )
-    return "extend" if g_have < g_want else "keep"
-
-
-def train_seed(cfg, seed: int, run_dir: Path, n_devices: int | None, plan: str) -> float | None:
-    """Train (or extend) one seed; the wall seconds its run has taken in all (None when kept).
-
-    An extended run continues from its last checkpoint (``--resume --generations``): bit
-    for bit the run that was started with the longer setting, and its wall time is the
-    sum of both parts."""
-    from quadstep.runs import progress, runner
-
-    if plan == "keep":
-        print(f"seed {seed}: {run_dir} already holds this finished run; keeping it (--force retrains)")
-        return None
-    before = 0.0
-    if plan == "extend":
-        before = json.loads((run_dir / "wall.json").read_text())["wall_s"]
-    t0 = time.perf_counter()
-    runner.run(
-        cfg,
-        seed,
-        run_dir,
-        overwrite=plan == "train",
-        resume=plan == "extend",
-        video=False,
-        n_devices=n_devices,
-        log=progress.Reporter(mode="lines"),
-        argv=[sys.executable, *sys.argv],
-    )
-    wall = before + time.perf_counter() - t0
-    (run_dir / "wall.json").write_text(json.dumps({"wall_s": round(wall, 1)}) + "\n")
-    return wall
-
-
-def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict, object, object]:
-    """The table row of a finished run, its held-out MJX evaluation and its world (for figures)."""
-    import numpy as np
-
-    from quadstep import evaluate
-    from quadstep.core import success
-    from quadstep.viz import plots
-
-    run = evaluate.load(run_dir)
-    an = run.analyser()
-    starts = an.heldout_starts(run.seed)
-    held = an.evaluate(run.genome, starts)
-    ok = held.success
-    row = {
-        "seed": run.seed,
-        "success_mjx": float(ok.mean()),
-        "succeeded": bool(ok.mean() >= run.cfg.success.rate),
-        "median_final_distance_m": float(np.median(held.summary.final_distance)),
-        "best_fitness": float(run.best.get("fitness", float("nan"))),
-    }
-    if native_too:
-        from quadstep.core import native
-
-        nat = native.evaluate(run.world, run.cfg, run.genome, starts)
-        row["success_native"] = float(success.episode_success(nat.summary).mean())
-    else:
-        row["success_native"] = None
-    row["first_success_generation"] = first_success_generation(run, an, starts)
-    orders = [success.order_from_first_steps(held.summary.foot_on_step[i]) for i in range(len(ok)) if ok[i]]
-    if orders:
-        common, _ = collections.Counter(orders).most_common(1)[0]
-        row["climb_order"] = "-".join(common)
-        row["paper_order_share"] = sum(o == PAPER_ORDER for o in orders) / len(orders)
-        ratios = [
-            plots.amplitude_ratio(held.trajectory.qpos_joints[i], held.trajectory.active[i])
-            for i in range(len(ok))
-            if ok[i]
-        ]
-        row["front_hind_j2_ratio"] = float(np.median(ratios))
-    else:
-        row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)
-    try:
-        row["wall_s"] = json.loads((run_dir / "wall.json").read_text())["wall_s"]
-    except FileNotFoundError:
-        meta = json.loads((run_dir / "run.json").read_text())
-        row["wall_s"] = meta.get("compile_s", 0) + meta.get("run_s", 0)
-    return row, held, run.world
-
-
-def first_success_generation(run, an, starts) -> int | None:
-    """The first generation whose best-so-far genome succeeds from the held-out starts.
-
-    Walks best_history.npz (every genome that raised the best-so-far fitness) in order;
-    None if none of them succeeds.
-    """
-    import numpy as np
-
-    path = run.dir / "best_history.npz"
-    if not path.is_file():
-        return None
-    with np.load(path, allow_pickle=False) as z:
-        gens, genomes = z["generation"], z["genome"]
-    for g, genome in zip(gens, genomes, strict=True):
-        if an.evaluate(genome, starts).success.mean() >= run.cfg.success.rate:
-            return int(g)
-    return None
-
-
-def fmt(v) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.2f}" if abs(v) < 100 else f"{v:.0f}"
-    return str(v)
-
-
-def fmt_share(v) -> str:
-    return "–" if v is None else f"{v:.0%}"
-
-
-def write_table(rows: list[dict], out: Path) -> None:
-    import numpy as np
-
-    with open(out / "results.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=[c for c, _ in COLUMNS])
-        w.writeheader()
-        for r in rows:
-            w.writerow({c: r.get(c) for c, _ in COLUMNS})
-    lines = ["| " + " | ".join(h for _, h in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    shares = ("success_mjx", "success_native", "paper_order_share")
-    for r in rows:
-        cells = [fmt_share(r.get(c)) if c in shares else fmt(r.get(c)) for c, _ in COLUMNS]
-        lines.append("| " + " | ".join(cells) + " |")
-    n_ok = sum(bool(r["succeeded"]) for r in rows)
-    firsts = [r["first_success_generation"] for r in rows if r["first_success_generation"] is not None]
-    walls = [r["wall_s"] for r in rows if r.get("wall_s") is not None]
-    lines += [
-        "",
-        f"**{n_ok} of {len(rows)} seeds succeed** (≥ 80 % of 32 held-out starts reach the goal over the step, upright).",
-        f"Median wall time per seed: {np.median(walls):.0f} s; "
-        + (f"median first-success generation: {np.median(firsts):.0f}." if firsts else "no seed succeeded."),
-    ]
-    (out / "results.md").write_text("\n".join(lines) + "\n")
-
-
-def write_figures(rows: list[dict], helds: dict, worlds: dict, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from quadstep.viz import plots
-
-    seeds = [r["seed"] for r in rows]
-    world = worlds[seeds[0]]
-    fig, ax = plt.subplots(figsize=(8, 5))
-    plots.draw_world(ax, world)
-    for k, r in enumerate(rows):
-        held = helds[r["seed"]]
-        ok = held.success
-        i = int(np.argmax(ok)) if ok.any() else 0
-        act = held.trajectory.active[i]
-        p = held.trajectory.pos[i][act] if act.any() else held.trajectory.pos[i][:1]
-        color = plt.cm.tab10(k % 10)
-        ax.plot(p[:, 0], p[:, 1], color=color, lw=1.4, label=f"seed {r['seed']} ({r['success_mjx']:.0%})")
-        ax.plot(p[-1, 0], p[-1, 1], "o", color=color, ms=3)
-    ax.set_xlim(-0.3, world.cfg.goal_x + 0.5)
-    ax.set_ylim(-0.6, 0.6)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m), toward the goal")
-    ax.set_ylabel("y (m)")
-    ax.set_title("Best individual of each seed, held-out start, seen from above (cf. paper Fig. 2)")
-    ax.legend(loc="upper left", fontsize=7, ncol=2)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "fig2_paths.png", dpi=130)
-    plt.close(fig)
-
-    best = max(rows, key=lambda r: (r["success_mjx"], r["best_fitness"]))
-    held = helds[best["seed"]]
-    ok = held.success
-    i = int(np.argmax(ok)) if ok.any() else 0
-    plots.joint2_angles(
-        held.trajectory.qpos_joints[i], held.trajectory.active[i], out / "fig3_joint2.png", world.cfg.timestep
-    )
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     devices.configure_host_devices()
-    from quadstep.core import config as config_mod
-    from quadstep.core.world import WorldError
-    from quadstep.runs import runner
+    from quadstep.studies import reproduction
 
     try:
-        seeds = parse_seeds(args.seeds)
-        cfg = config_mod.load(args.config) if args.config else config_mod.default_config()
-        cfg = config_mod.override(cfg, args.overrides)
-        config_mod.validate(cfg)
-    except (ValueError, config_mod.ConfigError, WorldError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    devices.enable_compilation_cache(devices.default_cache_dir() if args.cache_dir is None else args.cache_dir)
+        seeds = reproduction.parse_seeds(args.seeds)
+        cfg = _cli.resolve_config(args)
+        _cli.enable_cache(args)
+        reproduction.reproduce(
+            cfg, seeds, args.out, force=args.force, native=not args.no_native,
+            n_devices=args.devices or None, table_only=args.table_only,
+        )  # fmt: skip
+    except QuadstepError as e:
+        return _cli.error(e, FLAGS)
     out = Path(args.out)
-    if not args.table_only:
-        try:
-            plans = {seed: plan_seed(cfg, out / f"seed{seed}", args.force) for seed in seeds}
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        out.mkdir(parents=True, exist_ok=True)
-        config_mod.save(cfg, out / "config.json")  # the config the seeds were trained with
-        for seed in seeds:
-            train_seed(cfg, seed, out / f"seed{seed}", args.devices or None, plans[seed])
-    rows, helds, worlds = [], {}, {}
-    for seed in seeds:
-        d = out / f"seed{seed}"
-        if not finished(d):
-            print(f"seed {seed}: no finished run in {d}; left out of the table")
-            continue
-        row, held, worlds[seed] = judge_seed(d, native_too=not args.no_native)
-        rows.append(row)
-        helds[seed] = held
-        print(
-            f"seed {seed}: success {row['success_mjx']:.0%} (native {fmt(row['success_native'])}), "
-            f"first success at generation {fmt(row['first_success_generation'])}, wall {fmt(row['wall_s'])} s"
-        )
-    if not rows:
-        print("error: no finished seed to tabulate", file=sys.stderr)
-        return 1
-    write_table(rows, out)
-    write_figures(rows, helds, worlds, out)
     print((out / "results.md").read_text())
-    print(
-        f"wrote {out / 'results.csv'}, {out / 'results.md'}, {out / 'fig2_paths.png'}, {out / 'fig3_joint2.png'}"
-    )
+    names = ("results.csv", "results.md", "fig2_paths.png", "fig3_joint2.png")
+    print("wrote " + ", ".join(str(out / n) for n in names))
     return 0
 
 

@@ -1,58 +1,46 @@
 """``python -m quadstep.train``: evolve a gait, write a run directory.
 
-The command line around ``quadstep.runner.run``; see that module for what a run
-directory holds.  Bad input (a config key or value, an MJCF that does not
-parse, an output directory that holds a run, a checkpoint that is corrupt or of
-another config or version) is reported in one line on stderr with exit code 2,
-before anything is written.  Checkpoints are written every ``--checkpoint-every``
-generations; ``--resume RUN_DIR`` continues a killed run bit for bit; Ctrl-C
-(SIGINT) or SIGTERM finishes the block in flight, checkpoints, prints how to
-resume and exits 130 (143).
+The command line of ``quadstep.train`` (``quadstep.runs.training.train``); what a run
+directory holds: ``quadstep.runs.rundir``.  Bad input (a config key or value, an MJCF
+that does not parse, an output directory that holds a run, a checkpoint that is
+corrupt or of another config or version) is reported in one line on stderr with
+exit code 2, before anything is written.  Checkpoints are written every
+``--checkpoint-every`` generations; ``--resume RUN_DIR`` continues a killed run bit
+for bit; Ctrl-C (SIGINT) or SIGTERM finishes the block in flight, checkpoints,
+prints how to resume and exits 130 (143).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
+import types
 from pathlib import Path
 
-from quadstep import devices
-from quadstep.runs import progress
-from quadstep.runs.checkpoint import CheckpointError
-from quadstep.runs.runner import (
-    Interrupted,
-    UsageError,
-    default_cache_dir,
-    enable_compilation_cache,
-    load_run,
-    run,
-)
+from quadstep import _cli, devices
+from quadstep.errors import Interrupted, QuadstepError, RunError
 
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """--help shows each option's default, unless its help already names it or it has none."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        if "default" in text or action.default is argparse.SUPPRESS:
-            return text
-        if isinstance(action, argparse._StoreTrueAction):
-            return text + " (default: off)"
-        if action.default is None or action.default == []:
-            return text
-        return super()._get_help_string(action)
+FLAGS = {
+    "out": "--out",
+    "resume": "--resume",
+    "overwrite": "--overwrite",
+    "checkpoint_every": "--checkpoint-every",
+    "n_devices": "--devices",
+    "seed": "--seed",
+}
+"""train()'s arguments as this command's flags (for its error messages)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
     from quadstep.core.config import default_config
 
     d = default_config()
-    p = argparse.ArgumentParser(
-        prog="python -m quadstep.train",
-        description="Evolve a CPG+ANN gait that walks the quadruped over the step to the goal.",
-        formatter_class=HelpFormatter,
+    p = _cli.parser(
+        "python -m quadstep.train",
+        "Evolve a CPG+ANN gait that walks the quadruped over the step to the goal.",
         epilog="Any config field can be set with --set SECTION.FIELD=VALUE (repeatable); "
         "--list-keys prints them all with their defaults.",
     )
@@ -75,20 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"ga.strategy: elitist_ga, simple_ga, gesmr_ga, cma_es, ... (default {d.ga.strategy})",
     )
     p.add_argument("--out", default=None, help="run directory (default: runs/seed<SEED>-<time>)")
-    p.add_argument(
-        "--config",
-        default=None,
-        help="JSON config file to start from (e.g. a run's config.json; default: the built-in defaults, "
-        "which --list-keys prints); the flags and --set apply on top",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set rollout.n_starts=8",
-    )
+    _cli.add_config_options(p)
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
     p.add_argument(
         "--resume",
@@ -126,11 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also log every metric to TensorBoard, in DIR (default when given without DIR: "
         "RUN_DIR/tensorboard); needs the extra: uv sync --extra tensorboard",
     )
-    p.add_argument(
-        "--cache-dir",
-        default=None,
-        help="persistent compilation cache (default ~/.cache/quadstep/jax; '' disables)",
-    )
+    _cli.add_cache_option(p)
     p.add_argument(
         "--list-keys", action="store_true", help="print every config key with its default and exit"
     )
@@ -139,98 +110,91 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_config(args, base=None):
     """The config of args: --config (or ``base``, or the defaults), then the flags, then --set."""
-    from quadstep.core import config as config_mod
-
-    if args.config:
-        cfg = config_mod.load(args.config)
-    else:
-        cfg = base if base is not None else config_mod.default_config()
     flags = {
         "ga.population": args.population,
         "ga.generations": args.generations,
         "ga.strategy": args.strategy,
     }
-    cfg = config_mod.replace(cfg, {k: v for k, v in flags.items() if v is not None})
-    cfg = config_mod.override(cfg, args.overrides)
-    config_mod.validate(cfg)
-    return cfg
+    return _cli.resolve_config(args, base, flags)
 
 
-def one_line(text: str) -> str:
-    """A message of several lines (MuJoCo's XML errors) as one: joined by '; '."""
-    msg = ""
-    for line in filter(None, (part.strip() for part in text.splitlines())):
-        msg += ("" if not msg else " " if msg.endswith(":") else "; ") + line
-    return msg
+def _plan(args) -> tuple:
+    """(config, seed, run directory) of the command line; --resume reads them from the run."""
+    from quadstep.runs import rundir
+
+    if not args.resume:
+        seed = 0 if args.seed is None else args.seed
+        return (
+            resolve_config(args),
+            seed,
+            Path(args.out or f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}"),
+        )
+    if args.overwrite:
+        raise RunError("--resume and --overwrite contradict each other; pass one of them")
+    if args.out and Path(args.out).resolve() != Path(args.resume).resolve():
+        raise RunError("--resume RUN_DIR continues RUN_DIR; drop --out")
+    saved = rundir.open_run(args.resume)
+    # flags given with --resume must agree with the run's config (train() says what differs)
+    return resolve_config(args, base=saved.cfg), saved.seed if args.seed is None else args.seed, saved.dir
+
+
+def _resume_hint(out: Path) -> str:
+    return f"python -m quadstep.train --resume {shlex.quote(str(out))}"
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep.core import config as config_mod
-    from quadstep.core.world import WorldError
+    from quadstep.runs import progress, rundir, training
 
     if args.list_keys:
-        d = config_mod.to_dict(config_mod.default_config())
-        for sec, fields in d.items():
+        for sec, fields in config_mod.to_dict(config_mod.default_config()).items():
             for k, v in fields.items():
                 print(f"{sec}.{k} = {json.dumps(v)}")
         return 0
     out = None
     try:
-        if args.resume:
-            if args.overwrite:
-                raise UsageError("--resume and --overwrite contradict each other; pass one of them")
-            if args.out and Path(args.out).resolve() != Path(args.resume).resolve():
-                raise UsageError("--resume RUN_DIR continues RUN_DIR; drop --out")
-            saved = load_run(args.resume)
-            # flags given with --resume must agree with the run's config (run() says what differs)
-            cfg = resolve_config(args, base=saved.cfg)
-            seed = saved.seed if args.seed is None else args.seed
-            out = Path(args.resume)
-        else:
-            cfg = resolve_config(args)
-            seed = 0 if args.seed is None else args.seed
-            out = Path(args.out or f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-        enable_compilation_cache(default_cache_dir() if args.cache_dir is None else args.cache_dir)
-        tb = None if args.tensorboard is None else (args.tensorboard or out / "tensorboard")
+        cfg, seed, out = _plan(args)
+        _cli.enable_cache(args)
+        tb = None if args.tensorboard is None else (args.tensorboard or out / rundir.TENSORBOARD)
         with progress.Reporter("quiet" if args.quiet else "auto", tensorboard=tb) as report:
             report(progress.config_text(cfg))
-            run(
-                cfg,
-                seed,
-                out,
-                overwrite=args.overwrite,
-                resume=bool(args.resume),
-                checkpoint_every=args.checkpoint_every,
-                plots=not args.no_plots,
-                video=not args.no_video,
-                n_devices=args.devices or None,
-                log=report,
+            training.train(
+                cfg, seed, out, overwrite=args.overwrite, resume=bool(args.resume),
+                checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,
+                n_devices=args.devices or None, log=report,
                 argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
-            )
-            report(progress.files_text(out))
-            report(f"watch it walk: python -m quadstep.evaluate {out}")
-    except (
-        config_mod.ConfigError,
-        UsageError,
-        WorldError,
-        CheckpointError,
-        progress.TensorBoardMissing,
-    ) as e:
-        print(f"error: {one_line(str(e))}", file=sys.stderr)
-        return 2
+            )  # fmt: skip
+            report(rundir.describe(out))
+            report(f"watch it walk: python -m quadstep.evaluate {shlex.quote(str(out))}")
     except Interrupted as e:
-        print(str(e), file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        hint = (
-            f"; resume with: python -m quadstep.train --resume {out}"
-            if out and (out / "config.json").is_file()
-            else ""
+        print(
+            f"interrupted at generation {e.generation}/{e.total}, checkpoint written; "
+            f"resume with: {_resume_hint(e.out)}",
+            file=sys.stderr,
         )
-        print(f"interrupted{hint}", file=sys.stderr)
+        return e.exit_code
+    except QuadstepError as e:
+        return _cli.error(e, FLAGS)
+    except KeyboardInterrupt:
+        resumable = out is not None and (out / rundir.CONFIG).is_file()
+        print(f"interrupted{'; resume with: ' + _resume_hint(out) if resumable else ''}", file=sys.stderr)
         return 130
     return 0
+
+
+class _TrainModule(types.ModuleType):
+    """``quadstep.train`` is this command line and, as an attribute of the package, the
+    function ``quadstep.train(cfg, ...)``: importing the command line (which binds the
+    package attribute to this module) must not take the function away."""
+
+    def __call__(self, *args, **kwargs):
+        from quadstep.runs.training import train
+
+        return train(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _TrainModule
 
 
 if __name__ == "__main__":

@@ -218,6 +218,21 @@ class GenMetrics(NamedTuple):
     unstable: jax.Array
     best_genome: jax.Array
 
+    def row(self, j: int) -> dict[str, int | float]:
+        """Generation j of a block's stacked metrics as Python scalars (without the genome):
+        a metrics.csv row, less its wall-clock columns."""
+        return {f: np.asarray(getattr(self, f)[j]).item() for f in self._fields if f != "best_genome"}
+
+
+def strongly_typed(tree: Any) -> Any:
+    """The pytree with every leaf a strongly typed array (weak types dropped).
+
+    evosax builds some leaves from Python scalars (weakly typed); a fresh state and
+    one read back from a checkpoint then have the same avals, so one compiled block
+    serves both and a resumed run computes exactly what an uninterrupted one does.
+    """
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+
 
 class Keys(NamedTuple):
     """The run's named keys: init (prior sample), train (generations), heldout
@@ -299,9 +314,7 @@ class Evolver:
             best_fitness=jnp.array(-jnp.inf, jnp.float32),
             best_generation=jnp.array(-1, jnp.int32),
         )
-        # strongly typed leaves (evosax builds some from Python scalars): a state read
-        # back from a checkpoint then has the same avals and runs the same compiled block
-        return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), es)
+        return strongly_typed(es)
 
     def starts(self, generation) -> rollout.Start:
         _, k_starts, _ = generation_keys(self.keys, generation)

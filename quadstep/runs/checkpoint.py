@@ -23,20 +23,19 @@ at any instant leaves the previous checkpoint or the new one, never a torn one.
 
 from __future__ import annotations
 
-from quadstep.errors import CheckpointError
-
 import contextlib
-import hashlib
 import json
-import os
 import re
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+
+from quadstep.errors import CheckpointError
+from quadstep.runs import atomic
 
 FORMAT = 1
 CKPT_DIR = "checkpoints"
@@ -47,87 +46,6 @@ VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax")
 """Package versions that must match for a resumed run to continue bit for bit."""
 
 
-
-
-# ----------------------------------------------------------------------------- atomic files
-
-
-def _fsync_dir(d: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write ``path`` via ``write(fh)`` into a temporary file, fsync it, rename it over path.
-
-    A reader (or a kill at any instant) sees the old file or the new one, never a
-    part.  The temporary file (``.NAME.tmp-PID``) is removed if ``write`` raises.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    return atomic_write(path, lambda fh: fh.write(data))
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    return atomic_write_bytes(path, text.encode())
-
-
-# ----------------------------------------------------------------------------- config identity
-
-
-def config_hash(cfg_dict: dict) -> str:
-    """sha256 of the config's canonical JSON (sorted keys): same config, same hash."""
-    text = json.dumps(cfg_dict, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-EXTENSIBLE = ("ga.generations",)
-"""Config keys a resumed run may change: a run's first g generations do not depend on
-how many follow (every generation's keys come from the seed and its index), so
-``--resume RUN --generations N`` extends a run to N, bit for bit as if it had
-been started with N."""
-
-
-def config_diff(a: dict, b: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """'key: A != B' for every dotted key whose value differs (or is missing) between a and b."""
-    fa, fb = _flat(a), _flat(b)
-    missing = object()
-    diffs = []
-    for k in sorted((fa.keys() | fb.keys()) - set(ignore)):
-        va, vb = fa.get(k, missing), fb.get(k, missing)
-        if va != vb:
-            show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
-            diffs.append(f"{k}: {show(va)} != {show(vb)}")
-    return diffs
 
 
 # ----------------------------------------------------------------------------- state <-> arrays
@@ -244,6 +162,8 @@ def save(
     metrics: the rows so far (one dict per finished generation, keys ``fields``).
     Returns the checkpoint's path.
     """
+    from quadstep.core import config
+
     arrays = flatten_state(state)
     generation = int(arrays["state.generation"])
     if len(metrics) != generation:
@@ -255,14 +175,14 @@ def save(
         "seed": int(seed),
         "train_key": train_key_data(seed),
         "versions": versions,
-        "config_hash": config_hash(cfg_dict),
+        "config_hash": config.digest(cfg_dict),
         "config": cfg_dict,
         "metric_fields": list(fields),
     }
     arrays["meta"] = np.array(json.dumps(meta))
     path = path_for(run_dir, generation)
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    atomic.atomic_write(path, lambda fh: np.savez(fh, **arrays))
     for _, old in listing(run_dir)[keep:]:
         with contextlib.suppress(OSError):
             old.unlink()
@@ -310,6 +230,7 @@ def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
 def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
     """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
+    from quadstep.core import config
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}; this reads {FORMAT}")
     saved_v = meta.get("versions", {})
@@ -323,8 +244,8 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
             f"checkpoint {path} was written by other package versions: {'; '.join(vdiff)}; "
             "resume it with those (uv sync --frozen at that commit) or start a new run"
         )
-    if meta.get("config_hash") != config_hash(cfg_dict) and (
-        diff := config_diff(meta.get("config", {}), cfg_dict, ignore=EXTENSIBLE)
+    if meta.get("config_hash") != config.digest(cfg_dict) and (
+        diff := config.diff(meta.get("config", {}), cfg_dict, ignore=config.EXTENSIBLE)
     ):
         shown = "; ".join(diff[:5]) + (f"; ... ({len(diff)} keys)" if len(diff) > 5 else "")
         raise CheckpointError(
@@ -386,14 +307,3 @@ def latest(
             bad[0] if len(bad) == 1 else f"no usable checkpoint: {bad[0]} (and {len(bad) - 1} more)"
         )
     return None
-
-
-def remove_temporaries(run_dir: str | Path) -> list[Path]:
-    """Delete the temporary files that a killed writer left in run_dir and its checkpoints."""
-    removed = []
-    for d in (Path(run_dir), Path(run_dir) / CKPT_DIR):
-        for p in d.glob(".*.tmp-*") if d.is_dir() else []:
-            with contextlib.suppress(OSError):
-                p.unlink()
-                removed.append(p)
-    return removed

@@ -1,6 +1,6 @@
 """How a run reports itself: a progress bar on a terminal, plain lines elsewhere, or nothing.
 
-``Reporter`` is what ``runner.run`` takes as ``log``: call it with a line of
+``Reporter`` is what ``quadstep.train`` takes as ``log``: call it with a line of
 text for a message, and ``generations(rows, total, steps_per_s, left_s)``
 after each block of generations.  Its mode:
 
@@ -12,13 +12,11 @@ after each block of generations.  Its mode:
 
 Optionally every metric also goes to TensorBoard (``tensorboard=DIR``; needs the
 ``tensorboard`` extra: ``uv sync --extra tensorboard``).  ``as_reporter(print)``
-wraps a plain callable in a lines-mode reporter, so ``runner.run(log=print)``
-keeps working.
+wraps a plain callable in a lines-mode reporter, so ``quadstep.train(..., log=print)``
+works.
 """
 
 from __future__ import annotations
-
-from quadstep.errors import TensorBoardMissing
 
 import shutil
 import sys
@@ -28,6 +26,8 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
+
+from quadstep.errors import TensorBoardMissing
 
 MODES = ("auto", "bar", "lines", "quiet")
 
@@ -220,7 +220,7 @@ def _is_terminal(stream: TextIO) -> bool:
 
 
 def as_reporter(log: Callable[[str], Any] | Reporter | None) -> Reporter:
-    """A Reporter from runner.run's ``log``: itself, a lines-mode wrapper of a callable, or quiet."""
+    """A Reporter from train's ``log``: itself, a lines-mode wrapper of a callable, or quiet."""
     if isinstance(log, Reporter):
         return log
     if log is None:
@@ -228,7 +228,7 @@ def as_reporter(log: Callable[[str], Any] | Reporter | None) -> Reporter:
     return Reporter("lines", emit=log)
 
 
-def config_text(cfg, default=None, width: int = 100) -> str:
+def config_text(cfg: Any, default: Any = None, width: int = 100) -> str:
     """The resolved config, one line per section; fields that differ from ``default`` get a *."""
     import dataclasses
     import json
@@ -250,54 +250,3 @@ def config_text(cfg, default=None, width: int = 100) -> str:
             )
         )
     return "\n".join(lines)
-
-
-FILE_NOTES = {
-    "config.json": "the resolved config (--config it to run again)",
-    "run.json": "seed, command line, versions, devices, timings",
-    "metrics.csv": "one row per generation",
-    "best.npz": "the best genome",
-    "best_history.npz": "every genome that raised the best so far",
-    "summary.json": "the best genome on held-out starts: success, distances",
-    "fitness.png": "fitness per generation",
-    "fitness_spread.png": "the population's fitness spread per generation",
-    "path.png": "torso paths from held-out starts, from above",
-    "joint2.png": "joint-2 angles, front and hind legs",
-    "best.mp4": "video of the best individual",
-    "best.gif": "the same, as a GIF",
-    "checkpoints": "checkpoints (for --resume)",
-    "tensorboard": "TensorBoard logs (tensorboard --logdir ...)",
-    "episode.json": "the episode's figures",
-    "episode.mp4": "video of the episode",
-    "episode.gif": "the same, as a GIF",
-    "cpg.png": "CPG outputs and their phase lags",
-    "gait.png": "gait diagram: which foot is on the ground when",
-    "torso.png": "torso height and pitch",
-}
-
-
-def files_text(out: str | Path, title: str | None = None) -> str:
-    """What a run (or evaluation) directory holds: one line per file, with its size and what it is."""
-    out = Path(out)
-    lines = [title or f"wrote {out}/"]
-    if not out.is_dir():
-        return lines[0]
-    entries = sorted(out.iterdir(), key=lambda p: (p.is_dir(), p.name))
-    width = max((len(p.name) for p in entries), default=0) + 1
-    for p in entries:
-        if p.is_dir():
-            size = f"{sum(1 for _ in p.iterdir())} files"
-            name = p.name + "/"
-        else:
-            size = _size(p.stat().st_size)
-            name = p.name
-        lines.append(f"  {name:<{width}} {size:>9}  {FILE_NOTES.get(p.name, '')}".rstrip())
-    return "\n".join(lines)
-
-
-def _size(n: int) -> str:
-    for unit in ("B", "kB", "MB", "GB"):
-        if n < 1000 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return f"{n} B"

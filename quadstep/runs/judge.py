@@ -1,6 +1,6 @@
-"""The end of a run: the best genome re-evaluated, judged on held-out starts, plotted.
+"""The end of a run: the champion chosen, re-evaluated, judged on held-out starts, plotted.
 
-``final_evaluation`` re-runs the best genome alone from the starts of the
+``choose_champion`` picks best.npz's genome on validation starts; ``final_evaluation`` re-runs the best genome alone from the starts of the
 generation that scored it (the gap to the recorded fitness is reported, not
 hidden: float32 results can shift with the batch layout, and a gait can amplify
 that), then from the seed's held-out starts (success, paper Fig. 2 paths,
@@ -9,10 +9,21 @@ Fig. 3 joint angles), and returns the summary that becomes summary.json.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from quadstep.runs import rundir
+
+if TYPE_CHECKING:
+    from quadstep.core.analysis import Analyser, Evaluation
+    from quadstep.core.config import Config
+    from quadstep.core.evolve import EvolveState
 
 
-def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
+def choose_champion(
+    an: Analyser, cfg: Config, seed: int, state: EvolveState, history: rundir.History = ()
+) -> dict[str, Any]:
     """The genome best.npz holds: of the best-so-far genome, every earlier genome that
     raised the best so far (``history``: (generation, genome, fitness) entries, as
     best_history.npz holds them) and the last generation's best
@@ -25,8 +36,8 @@ def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
     than an earlier one; the validation starts measure what
     the held-out judgement will, without touching its starts.
 
-    Returns a dict: genome (G,), fitness and generation (its training record),
-    validation_fitness, and the candidates' figures.
+    Returns a dict: best (a ``rundir.Best``: genome (G,), its training fitness and
+    generation, validation_fitness), and the figures of the choice (JSON-able).
     """
     import numpy as np
 
@@ -41,24 +52,18 @@ def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
         fits = np.concatenate([fits, np.array([h[2] for h in earlier], fits.dtype)])
         gens = np.concatenate([gens, np.array([h[0] for h in earlier], gens.dtype)])
     if cfg.ga.champion_starts < 1 or len(genomes) == 1:
-        return {
-            "genome": genomes[0],
-            "fitness": float(fits[0]),
-            "generation": int(gens[0]),
-            "validation_fitness": float("nan"),
-            "chosen_from": "best so far (no validation)",
-        }
+        best = rundir.Best(genomes[0], float(fits[0]), int(gens[0]), float("nan"))
+        return {**_figures(best), "best": best, "chosen_from": "best so far (no validation)"}
     keys = evolve.run_keys(seed)
     starts = rollout.sample_starts(an.world, cfg, keys.validation, cfg.ga.champion_starts)
     evs = [an.evaluate(g, starts) for g in genomes]
     val = np.array([float(np.mean(ev.summary.fitness)) for ev in evs])
     ok = np.array([float(np.mean(ev.success)) for ev in evs])
     i = int(np.lexsort((-val, -ok))[0])
+    best = rundir.Best(genomes[i], float(fits[i]), int(gens[i]), float(val[i]))
     return {
-        "genome": genomes[i],
-        "fitness": float(fits[i]),
-        "generation": int(gens[i]),
-        "validation_fitness": float(val[i]),
+        **_figures(best),
+        "best": best,
         "validation_success": float(ok[i]),
         "chosen_from": "best so far"
         if i == 0
@@ -77,44 +82,51 @@ def choose_champion(an, cfg, seed: int, state, history=()) -> dict:
     }
 
 
+def _figures(best: rundir.Best) -> dict[str, Any]:
+    return {
+        "fitness": best.fitness,
+        "generation": best.generation,
+        "validation_fitness": best.validation_fitness,
+    }
+
+
 def final_evaluation(
-    world,
-    cfg,
-    seed,
-    best,
-    best_fit,
-    best_gen,
+    an: Analyser,
+    seed: int,
+    best: rundir.Best,
     out: Path,
-    plots: bool,
-    metrics,
+    metrics: Sequence[dict] | None = None,
     video: bool = False,
-    analyser=None,
-) -> dict:
-    """Re-evaluate the best genome, judge it on held-out starts, draw the plots; with
-    ``video``, film it from the first held-out start it succeeds from (best.mp4)."""
+) -> dict[str, Any]:
+    """Re-evaluate the champion from its generation's starts, judge it from the seed's
+    held-out starts, draw the plots (with the run's ``metrics`` rows; None: no plots) and,
+    with ``video``, film it from the first held-out start it succeeds from (best.mp4).
+
+    Returns the dict that becomes summary.json.
+    """
     import jax.numpy as jnp
     import numpy as np
 
-    from quadstep.core import analysis, rollout
-    from quadstep.viz import plots as plots_mod
+    from quadstep.core import rollout
     from quadstep.core import success as success_mod
+    from quadstep.viz import plots as plots_mod
 
-    an = analyser or analysis.Analyser(world, cfg)
-    own = an.evaluate(best, an.training_starts(seed, best_gen))
+    world, cfg = an.world, an.cfg
+    own = an.evaluate(best.genome, an.training_starts(seed, best.generation))
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own.summary.fitness)[None])[0])
-    held = an.evaluate(best, an.heldout_starts(seed))
+    held = an.evaluate(best.genome, an.heldout_starts(seed))
     ok = held.success
     # the order the feet first stood on the step's top (contact with its face is not climbing)
     orders = [
         "-".join(success_mod.order_from_first_steps(held.summary.foot_on_step[i])) for i in range(len(ok))
     ]
     summary = {
-        "best_fitness": best_fit,
-        "best_generation": best_gen,
+        "best_fitness": best.fitness,
+        "best_generation": best.generation,
         "start_distance": world.start_distance,
         "reevaluation": {
             "fitness": re_fit,
-            "gap": re_fit - best_fit,
+            "gap": re_fit - best.fitness,
             "note": "the best genome re-run alone from its generation's starts; a gap is float32 "
             "batch-layout noise amplified by the gait's sensitivity",
         },
@@ -139,7 +151,7 @@ def final_evaluation(
         },
     }
     pick = int(np.argmax(ok)) if ok.any() else 0
-    if plots and metrics:
+    if metrics:
         plots_mod.fitness_curve(metrics, out / "fitness.png")
         plots_mod.fitness_spread(metrics, out / "fitness_spread.png")
         plots_mod.path_top_view(
@@ -156,11 +168,11 @@ def final_evaluation(
             world.cfg.timestep,
         )
     if video:
-        summary["video"] = best_video(world, cfg, held, pick, out / "best.mp4")
+        summary["video"] = best_video(an, held, pick, out / rundir.VIDEO)
     return summary
 
 
-def best_video(world, cfg, evaluation, i: int, path: Path) -> dict:
+def best_video(an: Analyser, evaluation: Evaluation, i: int, path: Path) -> dict[str, Any]:
     """Film episode i of an Evaluation to path; what was written, or why not (never raises
     for a missing OpenGL context: a finished run is not lost to its video)."""
     import time
@@ -169,6 +181,7 @@ def best_video(world, cfg, evaluation, i: int, path: Path) -> dict:
 
     from quadstep.viz import video as video_mod
 
+    world, cfg = an.world, an.cfg
     t0 = time.perf_counter()
     summary = jax.tree.map(lambda x: x[i], evaluation.summary)
     try:

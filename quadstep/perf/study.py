@@ -1,0 +1,174 @@
+"""The whole benchmark, as ``python -m quadstep.bench`` runs it: MJX beside native MuJoCo.
+
+``run`` times, each as the median of ``repeats`` calls after one warm-up call
+(``timing.measure``, round-robin):
+
+* **MJX**: the training step itself (``evolve.Evolver.block``, one generation
+  per call: ask, evaluate, tell), sharded over every local device.  Also its
+  compile time, cold (an empty persistent cache) and warm (a fresh process that
+  finds the cache: import, trace, load), and the memory XLA's buffer
+  assignment gives the compiled generation (arguments + outputs + temporaries:
+  on CPU this is the peak the generation allocates; on a GPU also the device's
+  own peak counter).
+* **native**: ``quadstep.core.native.Native``: the same MJCF and settings on
+  native MuJoCo (float64, ``mujoco.batch.Batch`` on every core), closed loop
+  from Python with the same jitted controller and episode rules, one batch call
+  per control step.  What a CPU user would write instead.  Its time is split
+  into the controller call, the physics call and the host's copies.
+* **profile**: the physics alone (no controller, constant targets) in both
+  engines, to show where each one's time goes.
+* **scaling**: rows over population (short episodes) and over episode length
+  (memory must not grow with it).
+
+env-steps/s counts every episode's every step (population x starts x steps /
+seconds): both engines run all of them.  Nothing here is asserted; the figures
+are logged and returned as one JSON-ready dict.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from quadstep import devices
+from quadstep.perf import report
+from quadstep.perf.timing import machine, measure, prepare_mjx, prepare_native, prepare_physics, warm_start
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+    from quadstep.core.world import World
+
+Log = Callable[[str], Any]
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """What the benchmark runs.
+
+    cfg: the generation timed (population, starts, episode length, world settings).
+    repeats: timed calls per figure (median), after a warm-up.
+    scaling_populations: populations of the scaling rows; scaling_episode: their episode length, s.
+    scaling_seconds: episode lengths (s) of the episode-length rows.
+    n_devices: MJX devices (None: all).  nthread: native threads (0: one per core).
+    native, profile: also time the native peer, and the physics-only rows.
+    cache_dir: persistent compilation cache (None: a fresh temporary one, so that 'cold' is cold).
+    """
+
+    cfg: Config
+    repeats: int = 3
+    scaling_populations: tuple[int, ...] = ()
+    scaling_seconds: tuple[float, ...] = ()
+    scaling_episode: float = 0.5
+    n_devices: int | None = None
+    nthread: int = 0
+    native: bool = True
+    profile: bool = True
+    cache_dir: str | None = None
+
+
+def run(s: BenchSettings, log: Log = print) -> dict[str, Any]:
+    """Time the generation of ``s.cfg`` in MJX and native MuJoCo, then the scaling rows.
+
+    Returns the JSON document: machine, config, cache_dir, main (a row per timed
+    item; the MJX row has warm_start), mjx_over_native(_cpu) when native ran, scaling.
+    """
+    import jax
+
+    from quadstep.core import config as config_mod
+    from quadstep.core import rollout
+    from quadstep.core import world as world_mod
+
+    tmp = None
+    cache_dir = s.cache_dir
+    if cache_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="quadstep-bench-cache-")
+        cache_dir = tmp.name
+    devices.enable_compilation_cache(cache_dir)
+    world = world_mod.load(s.cfg.world)
+    res = {"machine": machine(), "config": config_mod.to_dict(s.cfg), "cache_dir": cache_dir}
+    log(report.machine_line(res["machine"], jax.__version__))
+    log(report.generation_line(s.cfg, rollout.n_steps(s.cfg), s.repeats))
+    res.update(_main_rows(world, s, cache_dir, log))
+    res["scaling"] = _scaling(world, s, log)
+    res["machine"]["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]
+    if tmp is not None:
+        tmp.cleanup()
+    return res
+
+
+def _nthread(s: BenchSettings) -> int:
+    return s.nthread or devices.cpu_count()
+
+
+def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict[str, Any]:
+    """The main rows (MJX, native, physics only) and the warm start, logged; main and the ratios."""
+    from quadstep.core import config as config_mod
+
+    items = [prepare_mjx(world, s.cfg, s.n_devices)]
+    if s.native:
+        items.append(prepare_native(world, s.cfg, _nthread(s)))
+    if s.profile:
+        items.extend(prepare_physics(world, s.cfg, s.n_devices, _nthread(s)))
+    rows = measure(items, s.repeats)
+    by = {r["engine"]: r for r in rows}
+    mj = by["mjx"]
+    log(report.row_line(f"MJX, {mj['devices']} device(s)", mj))
+    # a fresh process, so that the cache (not this process's memory) is what makes it warm
+    mj["warm_start"] = warm_start(config_mod.to_dict(s.cfg), cache_dir, mj["devices"])
+    log(report.warm_start_line(mj, mj["warm_start"]))
+    res: dict[str, Any] = {}
+    if "native" in by:
+        nt = by["native"]
+        log(report.row_line(f"native MuJoCo, {nt['threads']} threads", nt))
+        log(report.native_split_line(nt))
+        res["mjx_over_native"] = mj["env_steps_per_s"] / nt["env_steps_per_s"]
+        res["mjx_over_native_cpu"] = mj["env_steps_per_cpu_s"] / nt["env_steps_per_cpu_s"]
+    for r in rows:
+        if "physics only" in r["engine"]:
+            log(report.row_line(r["engine"], r))
+    if "native" in by:
+        log(report.ratio_line(res))
+    res["main"] = rows
+    return res
+
+
+def _scaling(world: World, s: BenchSettings, log: Log) -> list[dict[str, Any]]:
+    """The rows over population (short episodes), then over episode length, logged."""
+    from quadstep.core import config as config_mod
+
+    cfg = s.cfg
+    k = cfg.rollout.n_starts
+    scaling = []
+    if s.scaling_populations:
+        log(f"\nscaling over population ({k} starts, {s.scaling_episode} s episodes):")
+    for pop in s.scaling_populations:
+        c = config_mod.replace(
+            cfg,
+            {
+                "ga.population": pop,
+                "rollout.episode_seconds": s.scaling_episode,
+                "ga.elites": min(cfg.ga.elites, pop // 4),
+            },
+        )
+        scaling.extend(_scaling_row(world, c, "population", pop, s, log))
+    if s.scaling_seconds:
+        log(f"\nscaling over episode length (population {cfg.ga.population} x {k} starts):")
+    for sec in s.scaling_seconds:
+        c = config_mod.replace(cfg, {"rollout.episode_seconds": sec})
+        scaling.extend(_scaling_row(world, c, "episode_s", sec, s, log))
+    return scaling
+
+
+def _scaling_row(world: World, cfg: Config, key: str, value: float, s: BenchSettings, log: Log) -> list[dict]:
+    """MJX (and native) timed for one scaling point; each row tagged ``key: value``."""
+    items = [prepare_mjx(world, cfg, s.n_devices)]
+    if s.native:
+        items.append(prepare_native(world, cfg, _nthread(s)))
+    rows = measure(items, s.repeats)
+    for r in rows:
+        r[key] = value
+    log(report.scaling_line(key, value, rows))
+    return rows

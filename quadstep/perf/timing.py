@@ -1,0 +1,331 @@
+"""What the bench times, and the facts it records beside the times.
+
+A generation is population x starts episodes of the full loop: sensors -> ANN
+-> CPG -> servo targets -> physics -> eq 9 and the episode rules.  Each timed
+item (``Timed``) is one call of something: the MJX training step, the native
+MuJoCo peer, or the physics alone in either engine; ``measure`` times them
+round-robin and reports medians.  Also here: the machine's facts, the memory
+XLA assigns a compiled call, and the warm-start probe (a fresh process that
+compiles the training step from the persistent cache).
+
+Imports no jax at module level: the probe times its own imports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, NamedTuple, TextIO
+
+import numpy as np
+
+from quadstep import devices
+from quadstep.errors import BenchError
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+    from quadstep.core.world import World
+
+PROBE_COMMAND = ("-m", "quadstep.bench", "--compile-probe")
+"""How ``warm_start`` re-invokes the bench in a fresh process (the hidden sub-mode)."""
+
+
+def _median(xs: list[float]) -> float:
+    """The median of a list of numbers, as a Python float."""
+    return float(np.median(np.asarray(xs)))
+
+
+def machine() -> dict[str, Any]:
+    """The machine the figures come from: date, CPU, cores, load, jax devices, XLA flags."""
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "cpu": cpu,
+        "cores": devices.cpu_count(),
+        "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
+        "jax_devices": [str(d) for d in jax.local_devices()],
+        "platform": jax.default_backend(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "python": platform.python_version(),
+    }
+
+
+def _mem_bytes(compiled: Any) -> dict[str, int]:
+    """XLA's buffer assignment for one compiled call, in bytes: argument, output,
+    temp, alias, and their peak (argument + output + temp - alias); {} if the
+    backend does not report it."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # not every backend reports it
+        return {}
+    if ma is None:
+        return {}
+    out = {
+        "argument_bytes": int(ma.argument_size_in_bytes),
+        "output_bytes": int(ma.output_size_in_bytes),
+        "temp_bytes": int(ma.temp_size_in_bytes),
+        "alias_bytes": int(getattr(ma, "alias_size_in_bytes", 0)),
+    }
+    out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] + out["temp_bytes"] - out["alias_bytes"]
+    return out
+
+
+def _device_peak() -> int | None:
+    """The first device's own peak of bytes in use (GPUs), or None where it keeps no count (CPU)."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats()
+    return None if not stats else int(stats.get("peak_bytes_in_use", 0)) or None
+
+
+class MJXGeneration:
+    """The training step for one config: compiled, its state, and a timed call.
+
+    Attributes: n_devices (the batch is split over them), trace_s and compile_s
+    (seconds to lower and to compile the step), memory (``_mem_bytes``).
+    """
+
+    def __init__(self, world: World, cfg: Config, n_devices: int | None):
+        import jax
+
+        from quadstep._mjx import mjx
+        from quadstep.core import evolve
+
+        batch, rep = devices.batch_shardings(n_devices)
+        self.n_devices = 1 if batch is None else batch.mesh.size
+        episodes = cfg.ga.population * cfg.rollout.n_starts
+        if episodes % self.n_devices:
+            raise BenchError(
+                f"population x starts = {episodes} does not split over {self.n_devices} devices; "
+                f"use a multiple of {self.n_devices} or n_devices=1"
+            )
+        put = (lambda x: jax.device_put(x, rep)) if rep is not None else (lambda x: x)
+        t0 = time.perf_counter()
+        self.mx = put(mjx.put_model(world.model))
+        self.evolver = evolve.Evolver(world, cfg, 0, sharding=batch, replicated=rep)
+        self.state = put(self.evolver.init())
+        self.total = np.int32(2**30)
+        lowered = self.evolver.block.lower(self.mx, self.state, self.total)
+        t1 = time.perf_counter()
+        self.block = lowered.compile()
+        t2 = time.perf_counter()
+        self.trace_s, self.compile_s = t1 - t0, t2 - t1
+        self.memory = _mem_bytes(self.block)
+
+    def __call__(self) -> float:
+        """Run one generation; its wall time, s."""
+        import jax
+
+        t = time.perf_counter()
+        self.state, m = self.block(self.mx, self.state, self.total)
+        jax.block_until_ready((self.state, m))
+        return time.perf_counter() - t
+
+
+class Timed(NamedTuple):
+    """Something to time: ``call()`` runs it once and returns extra figures (or {}).
+
+    steps: env-steps per call.  info: figures known before timing (compile s, memory).
+    """
+
+    name: str
+    call: Callable[[], dict]
+    steps: int
+    info: dict
+
+
+def measure(items: list[Timed], repeats: int) -> list[dict[str, Any]]:
+    """Warm each item up once, then time them round-robin ``repeats`` times (so
+    that a change in the machine's load hits all alike); a row per item with
+    the medians (s_per_generation, cpu_s_per_generation in s; env_steps_per_s,
+    env_steps_per_cpu_s; walls_s, every timed call's wall s)."""
+    for it in items:
+        it.call()
+    walls: dict[str, list[float]] = {it.name: [] for it in items}
+    cpus: dict[str, list[float]] = {it.name: [] for it in items}
+    extras: dict[str, list[dict]] = {it.name: [] for it in items}
+    for _ in range(repeats):
+        for it in items:
+            t, c = time.perf_counter(), time.process_time()
+            extra = it.call()
+            walls[it.name].append(time.perf_counter() - t)
+            cpus[it.name].append(time.process_time() - c)
+            extras[it.name].append(extra)
+    rows = []
+    for it in items:
+        s = _median(walls[it.name])
+        row = {"engine": it.name, **it.info, "s_per_generation": s, "env_steps_per_s": it.steps / s}
+        # CPU seconds of all this process's threads: less sensitive to other jobs on a shared machine
+        cpu = _median(cpus[it.name])
+        row.update(cpu_s_per_generation=cpu, env_steps_per_cpu_s=it.steps / cpu if cpu > 0 else None)
+        row["walls_s"] = walls[it.name]
+        for key in extras[it.name][0]:
+            row[key] = _median([e[key] for e in extras[it.name]])
+        rows.append(row)
+    return rows
+
+
+def prepare_mjx(world: World, cfg: Config, n_devices: int | None) -> Timed:
+    """The MJX training step (one generation per call), compiled; info has its
+    devices, trace and compile s and memory bytes."""
+    from quadstep.core import rollout
+
+    gen = MJXGeneration(world, cfg, n_devices)
+
+    def call():
+        gen()
+        return {}
+
+    info = {"devices": gen.n_devices, "trace_s": gen.trace_s, "compile_s": gen.compile_s, **gen.memory}
+    peak = _device_peak()
+    if peak:
+        info["device_peak_bytes"] = peak
+    steps = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
+    return Timed("mjx", call, steps, info)
+
+
+def _population(world: World, cfg: Config) -> tuple[Any, Any]:
+    """One genome and one start per episode (population x starts), as make_evaluate lays them out.
+
+    Returns (genomes (P*K, n_genes), starts with fields (P*K, ...)), genome-major.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from quadstep.core import ann, rollout
+
+    p, k = cfg.ga.population, cfg.rollout.n_starts
+    genomes = ann.sample(cfg.ann, jax.random.key(0), p)
+    starts = rollout.sample_starts(world, cfg, jax.random.key(1), k)
+    flat_g = jnp.repeat(genomes, k, axis=0)
+    flat_s = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
+    return flat_g, flat_s
+
+
+def prepare_native(world: World, cfg: Config, nthread: int) -> Timed:
+    """The same generation on native MuJoCo (``native.Native``); each call's
+    extras are its split, s: controller_s, physics_s, host_s."""
+    from quadstep.core import native, rollout
+
+    flat_g, flat_s = _population(world, cfg)
+    nat = native.Native(world, cfg, len(flat_g), nthread=nthread)
+
+    def call():
+        nat.run(flat_g, flat_s)
+        return {f"{k}_s": v for k, v in nat.timing.items()}
+
+    steps = len(flat_g) * rollout.n_steps(cfg)
+    return Timed("native", call, steps, {"threads": nat.batch.nthread})
+
+
+def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: int) -> list[Timed]:
+    """Physics alone, constant servo targets: MJX (vmapped scan of mjx.step) and
+    native (Batch.step, a call per step and one call per episode)."""
+    import jax
+    import mujoco.batch
+
+    from quadstep._mjx import mjx
+    from quadstep.core import rollout
+
+    _, starts = _population(world, cfg)
+    n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
+    batch, rep = devices.batch_shardings(n_devices)
+    mx = mjx.put_model(world.model)
+    template = mjx.make_data(mx)
+
+    def one(mx, qpos):
+        def body(d, _):
+            return mjx.step(mx, d), None
+
+        return jax.lax.scan(body, template.replace(qpos=qpos), None, length=steps)[0].qpos
+
+    qpos = starts.qpos.astype(template.qpos.dtype)
+    if batch is not None:
+        qpos, mx = jax.device_put(qpos, batch), jax.device_put(mx, rep)
+    t = time.perf_counter()
+    compiled = jax.jit(jax.vmap(one, in_axes=(None, 0))).lower(mx, qpos).compile()
+    compile_s = time.perf_counter() - t
+
+    def call_mjx():
+        jax.block_until_ready(compiled(mx, qpos))
+        return {}
+
+    b = mujoco.batch.Batch(world.model, n, nthread=nthread)
+    q = b.bind("qpos")
+    q0 = np.asarray(starts.qpos, np.float64)
+
+    def call_native():  # a call per step, as in the closed loop
+        b.reset()
+        q[:] = q0
+        for _ in range(steps):
+            b.step()
+        return {}
+
+    def call_native_nstep():  # the whole episode in one call: the C engine's ceiling
+        b.reset()
+        q[:] = q0
+        b.step(nstep=steps)
+        return {}
+
+    return [
+        Timed("mjx physics only", call_mjx, n * steps, {"compile_s": compile_s}),
+        Timed("native physics only", call_native, n * steps, {"threads": b.nthread}),
+        Timed("native physics only, one call", call_native_nstep, n * steps, {"threads": b.nthread}),
+    ]
+
+
+def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int) -> dict[str, Any]:
+    """Time a fresh process that compiles the same training step from the persistent cache.
+
+    Returns the probe's figures (``compile_probe``, s) plus process_wall_s, or
+    {"error": its last line of stderr}.
+    """
+    cmd = [sys.executable, *PROBE_COMMAND, "--cache-dir", cache_dir, "--devices", str(n_devices)]
+    t = time.perf_counter()
+    r = subprocess.run(
+        cmd, input=json.dumps(cfg_dict), capture_output=True, text=True, timeout=600, check=False
+    )
+    wall = time.perf_counter() - t
+    if r.returncode != 0:
+        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out["process_wall_s"] = wall
+    return out
+
+
+def compile_probe(source: TextIO, cache_dir: str | None, n_devices: int | None) -> dict[str, float]:
+    """The warm-start probe's work: read a config as JSON from ``source``, compile its training step.
+
+    Returns import_s, trace_s, compile_s and total_s (s); the clock starts
+    before the heavy imports, so a fresh process's import cost is in import_s.
+    """
+    t0 = time.perf_counter()
+    from quadstep.core import config as config_mod
+    from quadstep.core import world as world_mod
+
+    devices.enable_compilation_cache(cache_dir)
+    cfg = config_mod.from_dict(json.loads(source.read()))
+    world = world_mod.load(cfg.world)
+    t1 = time.perf_counter()
+    gen = MJXGeneration(world, cfg, n_devices)
+    return {
+        "import_s": t1 - t0,
+        "trace_s": gen.trace_s,
+        "compile_s": gen.compile_s,
+        "total_s": time.perf_counter() - t0,
+    }

@@ -1,0 +1,1 @@
+"""Runs: the run directory, training, checkpoints, the final judgement, episodes, progress."""

@@ -1,0 +1,229 @@
+"""One episode of a genome, recorded, as an object: figures, plots, video.
+
+``run_episode(run, start, ...)`` (what ``Run.episode`` and ``python -m
+quadstep.evaluate`` call) runs a genome from one of its seed's held-out starts
+(or the starts of the generation that scored it) on MJX or on native MuJoCo and
+returns an ``Episode``: the ``rollout.Summary`` and ``rollout.Trajectory`` of that
+episode with what it means (``figures``, ``report``) and how to look at it
+(``plot_path``, ``plots``, ``video``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from quadstep.errors import RunError
+
+if TYPE_CHECKING:
+    from quadstep.core.rollout import Start, Summary, Trajectory
+    from quadstep.runs.run import Run
+
+ENGINES = ("mjx", "native")
+START_SETS = ("heldout", "training")
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One recorded episode.
+
+    Attributes:
+      run: the run whose genome walked.  genome: (G,) float32, the genome.
+      engine: "mjx" or "native".  starts, start: which start ("heldout" or
+        "training", and its index).
+      summary: ``rollout.Summary`` of numpy scalars ((4,) for foot_on_step).
+      trajectory: ``rollout.Trajectory`` of numpy arrays with leading axis T steps.
+      dt: seconds per step.  compute_s: wall-clock seconds the episode took to compute
+        (compiling included).
+    """
+
+    run: Run
+    genome: np.ndarray
+    genome_source: str
+    engine: str
+    starts: str
+    start: int
+    summary: Summary
+    trajectory: Trajectory
+    dt: float
+    compute_s: float
+
+    @property
+    def success(self) -> bool:
+        """Crossed the step and reached the goal without falling (``success.episode_success``)."""
+        from quadstep.core import success
+
+        return bool(success.episode_success(self.summary))
+
+    def figures(self) -> dict[str, Any]:
+        """What the evaluate command prints, as a dict (episode.json); times in s, distances in m."""
+        from quadstep.core import success
+
+        s, dt, t, world = self.summary, self.dt, self.trajectory, self.run.world
+        to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
+        # while the episode ran: a creature that fell may still tumble over the face afterwards
+        past_face = np.nonzero((t.pos[:, 0] > world.cfg.step_x) & t.active)[0]
+        return {
+            "run": str(self.run.dir),
+            "genome": self.genome_source,
+            "engine": self.engine,
+            "start": f"{self.starts} {self.start}",
+            "episode_s": round(len(t.active) * dt, 3),
+            "success": self.success,
+            "final_distance_m": round(float(s.final_distance), 4),
+            "start_distance_m": round(float(world.start_distance), 4),
+            "min_distance_m": round(float(s.min_distance), 4),
+            "torso_over_step_face_s": None if len(past_face) == 0 else round(int(past_face[0]) * dt, 3),
+            "time_to_cross_s": to_time(s.steps_to_cross),
+            "time_to_goal_s": to_time(s.steps_to_goal),
+            "fitness": round(float(s.fitness), 3),
+            "fallen": bool(s.fallen),
+            "unstable": bool(s.unstable),
+            "climb_order": "-".join(success.order_from_first_steps(s.foot_on_step)),
+            "compute_s": round(self.compute_s, 2),
+        }
+
+    def report(self) -> str:
+        """The figures as a few aligned lines of text."""
+        return report_text(self.figures())
+
+    def plot_path(self, path: str | Path | None = None) -> Path:
+        """The torso's path from above, with the step and the goal (PNG; default a file in
+        the run's eval directory)."""
+        from quadstep.viz import plots
+
+        path = Path(path) if path is not None else self.default_dir() / "path.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        verdict = "succeeds" if self.success else "does not succeed"
+        title = f"Torso path, {self.starts} start {self.start}: {verdict}"
+        return plots.path_top_view(self.run.world, self.trajectory.pos, self.trajectory.active, path, title=title)
+
+    def plots(self, out: str | Path | None = None) -> list[Path]:
+        """Every plot of the episode in directory ``out``: path, joint2 (paper Fig. 3), cpg,
+        gait and torso PNGs (default: the run's eval directory)."""
+        from quadstep.viz import plots
+
+        out = Path(out) if out is not None else self.default_dir()
+        out.mkdir(parents=True, exist_ok=True)
+        t, w, dt = self.trajectory, self.run.world, self.dt
+        return [
+            self.plot_path(out / "path.png"),
+            plots.joint2_angles(t.qpos_joints, t.active, out / "joint2.png", dt),
+            plots.cpg_phases(t.cpg_y, t.active, out / "cpg.png", dt),
+            plots.gait_diagram(
+                t.contact_floor, t.contact_step, t.active, out / "gait.png", dt, int(self.summary.steps_to_cross)
+            ),
+            plots.torso_motion(t.pos, t.heading, t.active, out / "torso.png", dt, w.cfg.step_x, w.step_height),
+        ]
+
+    def video(self, path: str | Path | None = None, cfg: Any = None) -> Path:
+        """Film the episode to path (.mp4 or .gif; default episode.mp4 in the run's eval
+        directory); cfg: a ``viz.video.VideoConfig`` (default the run's).  Raises VideoError."""
+        from quadstep.viz import video
+
+        path = Path(path) if path is not None else self.default_dir() / "episode.mp4"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return video.episode_video(
+            self.run.world,
+            self.trajectory.qpos,
+            path,
+            cfg=cfg or self.run.cfg.video,
+            timestep=self.dt,
+            active=self.trajectory.active,
+            summary=self.summary,
+        )
+
+    def default_dir(self) -> Path:
+        """RUN_DIR/eval-<engine>-<starts><N>[-<genome file>]: where the evaluate command writes."""
+        from quadstep.runs import rundir
+
+        champion = self.genome_source == str(self.run.dir / rundir.BEST)
+        tag = "" if champion else f"-{Path(self.genome_source).stem}"
+        return self.run.dir / f"eval-{self.engine}-{self.starts}{self.start}{tag}"
+
+
+def starts_of(run: Run, which: str = "heldout") -> Start:
+    """The seed's starts: its held-out ones (``success.heldout_starts``), or the
+    ``rollout.n_starts`` of the generation that scored the champion."""
+    from quadstep.core import evolve, rollout
+
+    keys = evolve.run_keys(run.seed)
+    if which == "heldout":
+        return rollout.sample_starts(run.world, run.cfg, keys.heldout, run.cfg.success.heldout_starts)
+    if which == "training":
+        gen = run.best.generation if run.best is not None else 0
+        _, k, _ = evolve.generation_keys(keys, max(gen, 0))
+        return rollout.sample_starts(run.world, run.cfg, k, run.cfg.rollout.n_starts)
+    raise RunError(f"starts={which!r}: choose one of {', '.join(START_SETS)}")
+
+
+def run_episode(
+    run: Run,
+    start: int = 0,
+    *,
+    starts: str = "heldout",
+    engine: str = "mjx",
+    seconds: float | None = None,
+    genome: str | Path | np.ndarray | None = None,
+) -> Episode:
+    """Run a genome for one episode from start ``start`` of ``starts`` on ``engine``.
+
+    genome: the run's champion (best.npz) by default, or a genome file (.npz with
+    "genome", or .npy), or an array (G,).  seconds: episode length (default the run's
+    rollout.episode_seconds).  On MJX the jitted analysis rollout is the one training's
+    final evaluation used (same config), so the persistent compilation cache usually has it.
+    """
+    import jax
+
+    from quadstep.core import analysis
+
+    if engine not in ENGINES:
+        raise RunError(f"engine={engine!r}: choose one of {', '.join(ENGINES)}")
+    g, source = run.genome_of(genome)
+    if seconds is not None:
+        if not seconds > 0:
+            raise RunError(f"seconds={seconds}: must be > 0")
+        run = run.with_config(dataclasses.replace(
+            run.cfg, rollout=dataclasses.replace(run.cfg.rollout, episode_seconds=seconds)
+        ))  # fmt: skip
+    all_starts = starts_of(run, starts)
+    n = int(all_starts.qpos.shape[0])
+    if not 0 <= start < n:
+        raise RunError(f"start={start}: the run has {n} {starts} starts; choose 0..{n - 1}")
+    one = jax.tree.map(lambda x: x[start : start + 1], all_starts)
+    t0 = time.perf_counter()
+    if engine == "mjx":
+        an = run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg)
+        ev = an.evaluate(g, one)
+    else:
+        from quadstep.core import native
+
+        ev = native.evaluate(run.world, run.cfg, g, one, record=True)
+    took = time.perf_counter() - t0
+    first = lambda x: np.asarray(x)[0]  # noqa: E731
+    return Episode(
+        run, g, source, engine, starts, start,
+        jax.tree.map(first, ev.summary), jax.tree.map(first, ev.trajectory), run.dt, took,
+    )  # fmt: skip
+
+
+def report_text(fig: dict[str, Any]) -> str:
+    """An episode's figures (``Episode.figures``) as a few aligned lines."""
+    yes = lambda b: "yes" if b else "no"  # noqa: E731
+    when = lambda s: "never" if s is None else f"at {s:.2f} s"  # noqa: E731
+    return "\n".join([
+        f"episode: {fig['start']} start, {fig['episode_s']:.1f} s on {fig['engine']} ({fig['genome']})",
+        f"  success            {yes(fig['success'])}",
+        f"  final distance     {fig['final_distance_m']:.2f} m to the goal (started {fig['start_distance_m']:.2f} m)",
+        f"  torso past the step's face  {when(fig['torso_over_step_face_s'])}",
+        f"  crossed the step   {when(fig['time_to_cross_s'])} (every foot beyond its face, the last on its top)",
+        f"  reached the goal   {when(fig['time_to_goal_s'])}",
+        f"  fitness E          {fig['fitness']:.1f}",
+        f"  fell / unstable    {yes(fig['fallen'])} / {yes(fig['unstable'])}",
+        f"  legs onto the step {fig['climb_order'] or 'none'}",
+    ])  # fmt: skip

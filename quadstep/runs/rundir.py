@@ -1,0 +1,392 @@
+"""The run directory: the one table of its files, and every read and write of them.
+
+A run directory holds (``FILES``; ``describe`` prints it):
+
+  config.json       the resolved config (reload it with ``--config``)
+  run.json          seed, command line, versions, devices, timings; "finished" once complete
+  metrics.csv       one row per generation (``METRIC_FIELDS``)
+  best.npz          the champion genome (``np.load(path, allow_pickle=False)``)
+  best_history.npz  every genome that raised the best-so-far fitness
+  summary.json      the champion judged on held-out starts (``quadstep.runs.judge``)
+  fitness.png, fitness_spread.png, path.png, joint2.png   the plots
+  best.mp4          a video of the champion
+  checkpoints/      ckpt-GGGGGG.npz, the newest few (``quadstep.runs.checkpoint``)
+  tensorboard/      TensorBoard scalars, with ``--tensorboard``
+  eval-*/           episodes written by ``python -m quadstep.evaluate``
+
+Every file is written atomically (``quadstep.runs.atomic``).  Nothing here
+imports jax at import time.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import platform
+import shutil
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from quadstep import __version__
+from quadstep.errors import RunError
+from quadstep.runs import atomic, checkpoint
+
+CONFIG = "config.json"
+RUN = "run.json"
+METRICS = "metrics.csv"
+BEST = "best.npz"
+HISTORY = "best_history.npz"
+SUMMARY = "summary.json"
+VIDEO = "best.mp4"
+TENSORBOARD = "tensorboard"
+
+FILES: dict[str, str] = {
+    CONFIG: "the resolved config (--config it to run again)",
+    RUN: "seed, command line, versions, devices, timings",
+    METRICS: "one row per generation",
+    BEST: "the best genome",
+    HISTORY: "every genome that raised the best so far",
+    SUMMARY: "the best genome on held-out starts: success, distances",
+    "fitness.png": "fitness per generation",
+    "fitness_spread.png": "the population's fitness spread per generation",
+    "path.png": "torso paths from held-out starts, from above",
+    "joint2.png": "joint-2 angles, front and hind legs",
+    VIDEO: "video of the best individual",
+}
+"""Every file a training run writes, with what it is."""
+DIRS: dict[str, str] = {
+    checkpoint.CKPT_DIR: "checkpoints (for --resume)",
+    TENSORBOARD: "TensorBoard logs (tensorboard --logdir ...)",
+}
+"""The directories a training run writes."""
+EPISODE_FILES: dict[str, str] = {
+    "episode.json": "the episode's figures",
+    "episode.mp4": "video of the episode",
+    "episode.gif": "the same, as a GIF",
+    "path.png": "the torso's path from above",
+    "joint2.png": "joint-2 angles, front and hind legs",
+    "cpg.png": "CPG outputs and their phase lags",
+    "gait.png": "gait diagram: which foot is on the ground when",
+    "torso.png": "torso height and pitch",
+}
+"""The files of an episode directory (``Episode.save``, ``python -m quadstep.evaluate``)."""
+
+METRIC_FIELDS = (
+    "generation",
+    "best",
+    "mean",
+    "std",
+    "worst",
+    "q25",
+    "median",
+    "q75",
+    "best_ever",
+    "best_final_distance",
+    "best_reached",
+    "reached",
+    "fallen",
+    "unstable",
+    "wall_s",
+    "env_steps_per_s",
+)
+"""metrics.csv's columns: ``evolve.GenMetrics`` (fitness E of the population, aggregated
+over starts as ``rollout.aggregate`` says) and the block's wall seconds per generation
+and env-steps/s."""
+WALL_FIELDS = ("wall_s", "env_steps_per_s")
+"""The metrics columns that depend on the machine, not on the run's config and seed."""
+
+
+def versions() -> dict[str, str]:
+    """The versions of quadstep, Python and the packages a run's numbers depend on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"quadstep": __version__, "python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+# ----------------------------------------------------------------------------- creating one
+
+
+def existing(out: Path) -> list[str]:
+    """The run files and directories already in out (names; directories end in /)."""
+    found = [f for f in FILES if (out / f).exists()]
+    if checkpoint.listing(out):
+        found.append(checkpoint.CKPT_DIR + "/")
+    return found
+
+
+def prepare(out: str | Path, overwrite: bool) -> Path:
+    """Create the run directory out, refusing one that holds a run unless ``overwrite``
+    (then remove what a run writes: its files, checkpoints and TensorBoard logs)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunError(f"out={out} exists and is not a directory")
+    found = existing(out)
+    if found and not overwrite:
+        raise RunError(
+            f"{out} already holds a run ({', '.join(found[:3])}...); choose another out=, "
+            f"continue it with resume={out}, or pass overwrite=True to replace it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    for f in found:
+        if (out / f).is_file():
+            (out / f).unlink()
+    if overwrite:
+        for d in DIRS:  # a new run's checkpoints and curves, not two runs' mixed
+            if (out / d).is_dir():
+                shutil.rmtree(out / d)
+    remove_temporaries(out)
+    return out
+
+
+def remove_temporaries(out: str | Path) -> list[Path]:
+    """Delete the temporary files a killed writer left in the run directory and its checkpoints."""
+    return atomic.remove_temporaries(out, Path(out) / checkpoint.CKPT_DIR)
+
+
+# ----------------------------------------------------------------------------- config.json, run.json
+
+
+def write_config(out: Path, cfg_dict: dict[str, Any]) -> None:
+    atomic.atomic_write_json(out / CONFIG, cfg_dict)
+
+
+def write_meta(out: Path, meta: dict[str, Any]) -> None:
+    """run.json; one with "finished" marks a complete run, so write it last."""
+    atomic.atomic_write_json(out / RUN, meta)
+
+
+def read_meta(out: Path) -> dict[str, Any]:
+    """run.json as a dict; RunError if it is missing or unreadable."""
+    try:
+        meta = json.loads((out / RUN).read_text())
+        int(meta["seed"])
+    except FileNotFoundError:
+        raise RunError(f"{out}: no {RUN} (the run's seed): the run never started") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise RunError(f"{out}/{RUN} is unreadable ({e}); start the run again with overwrite=True") from None
+    return meta
+
+
+def is_finished(out: str | Path) -> bool:
+    """The directory holds a complete run (run.json says "finished")."""
+    try:
+        return bool(json.loads((Path(out) / RUN).read_text()).get("finished"))
+    except (FileNotFoundError, NotADirectoryError, json.JSONDecodeError, AttributeError):
+        return False
+
+
+@dataclass(frozen=True)
+class SavedRun:
+    """What a run directory says about its run: config (``core.config.Config``), seed, run.json."""
+
+    dir: Path
+    cfg: Any
+    seed: int
+    meta: dict[str, Any]
+
+
+def open_run(run_dir: str | Path, overrides: Iterable[str] = ()) -> SavedRun:
+    """The config (config.json, with 'section.field=value' ``overrides`` on top) and seed of
+    the run in run_dir.  RunError if it holds no run, ConfigError for a bad config."""
+    from quadstep.core import config as config_mod
+
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise RunError(f"{d}: no such run directory; train one there with out={d}")
+    if not (d / CONFIG).is_file():
+        raise RunError(
+            f"{d}: it holds no run (no {CONFIG}: it stopped before it started, or it is not a run "
+            f"directory); start one there with out={d} overwrite=True"
+        )
+    cfg = config_mod.override(config_mod.load(d / CONFIG), list(overrides))
+    meta = read_meta(d)
+    return SavedRun(d, cfg, int(meta["seed"]), meta)
+
+
+def saved_generations(out: Path) -> int:
+    """ga.generations of the run's config.json."""
+    return int(json.loads((out / CONFIG).read_text())["ga"]["generations"])
+
+
+# ----------------------------------------------------------------------------- metrics.csv
+
+
+def write_metrics(out: Path, rows: list[dict[str, Any]]) -> None:
+    """metrics.csv with these rows (a resumed run rewrites the rows its checkpoint holds)."""
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic.atomic_write_text(out / METRICS, buf.getvalue())
+
+
+def metrics_appender(fh: IO[str]) -> csv.DictWriter:
+    """A csv writer that appends rows to an open metrics.csv."""
+    return csv.DictWriter(fh, fieldnames=METRIC_FIELDS)
+
+
+def read_metrics(out: str | Path) -> list[dict[str, int | float]]:
+    """metrics.csv rows with numbers as int/float ([] if the file is absent)."""
+    path = Path(out) / METRICS
+    if not path.is_file():
+        return []
+    rows = []
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            rows.append({k: _number(v) for k, v in r.items()})
+    return rows
+
+
+def _number(v: str) -> int | float | str:
+    for kind in (int, float):
+        try:
+            return kind(v)
+        except (TypeError, ValueError):
+            pass
+    return v
+
+
+# ----------------------------------------------------------------------------- genomes
+
+
+@dataclass(frozen=True)
+class Best:
+    """best.npz: the champion genome (G,) float32, its training fitness E and generation,
+    its mean fitness from the validation starts (NaN when there was no validation)."""
+
+    genome: np.ndarray
+    fitness: float
+    generation: int
+    validation_fitness: float
+
+
+def write_best(out: Path, best: Best, seed: int) -> None:
+    atomic.atomic_write(
+        out / BEST,
+        lambda fh: np.savez(
+            fh,
+            genome=best.genome,
+            fitness=best.fitness,
+            generation=best.generation,
+            seed=seed,
+            validation_fitness=best.validation_fitness,
+        ),
+    )
+
+
+def read_genome(path: str | Path, n_genes: int) -> np.ndarray:
+    """A genome (n_genes,) float32 from .npz (key "genome", as best.npz) or .npy; RunError if not."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"genome={path}: no such file")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                if "genome" not in z:
+                    raise RunError(f"genome={path}: no array named 'genome' in it (has {', '.join(z)})")
+                g = np.asarray(z["genome"])
+        else:
+            g = np.asarray(np.load(path, allow_pickle=False))
+    except RunError:
+        raise
+    except Exception as e:
+        raise RunError(f"genome={path}: not a .npz or .npy genome ({e})") from None
+    if g.shape != (n_genes,) or not np.issubdtype(g.dtype, np.floating):
+        raise RunError(
+            f"genome={path}: has shape {g.shape} ({g.dtype}); this run's network needs {n_genes} floats "
+            "(was it saved with another ann.hidden?)"
+        )
+    if not np.isfinite(g).all():
+        raise RunError(f"genome={path}: holds non-finite numbers")
+    return g.astype(np.float32)
+
+
+def read_best(out: Path, n_genes: int) -> Best | None:
+    """best.npz, or None when the run has not written it yet."""
+    if not (out / BEST).is_file():
+        return None
+    genome = read_genome(out / BEST, n_genes)
+    with np.load(out / BEST, allow_pickle=False) as z:
+        get = lambda k, d: z[k].item() if k in z else d  # noqa: E731
+        return Best(genome, float(get("fitness", np.nan)), int(get("generation", -1)), float(get("validation_fitness", np.nan)))
+
+
+History = list[tuple[int, np.ndarray, float]]
+"""best_history.npz as entries (generation, genome (G,), fitness E), oldest first."""
+
+
+def write_history(out: Path, history: History) -> None:
+    gens = np.array([h[0] for h in history], np.int32)
+    genomes = np.array([h[1] for h in history], np.float32).reshape(len(history), -1)
+    fits = np.array([h[2] for h in history], np.float32)
+    atomic.atomic_write(out / HISTORY, lambda fh: np.savez(fh, generation=gens, genome=genomes, fitness=fits))
+
+
+def read_history(out: Path, before: int | None = None) -> History:
+    """The history entries of generations < before (all by default; a resumed run redoes the rest)."""
+    path = out / HISTORY
+    if not path.is_file():
+        return []
+    with np.load(path, allow_pickle=False) as z:
+        return [
+            (int(g), x, float(f))
+            for g, x, f in zip(z["generation"], z["genome"], z["fitness"], strict=True)
+            if before is None or g < before
+        ]
+
+
+# ----------------------------------------------------------------------------- summary.json
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    atomic.atomic_write_json(out / SUMMARY, summary)
+
+
+def read_summary(out: Path) -> dict[str, Any] | None:
+    """summary.json, or None when the run has not finished its final judgement."""
+    try:
+        return json.loads((out / SUMMARY).read_text())
+    except FileNotFoundError:
+        return None
+    except json.JSONDecodeError as e:
+        raise RunError(f"{out}/{SUMMARY} is unreadable ({e})") from None
+
+
+# ----------------------------------------------------------------------------- describing one
+
+
+def describe(out: str | Path, title: str | None = None) -> str:
+    """What a run (or episode) directory holds: one line per file, its size and what it is."""
+    out = Path(out)
+    lines = [title or f"wrote {out}/"]
+    if not out.is_dir():
+        return lines[0]
+    notes = {**EPISODE_FILES, **FILES, **DIRS, "best.gif": "the same, as a GIF"}
+    entries = sorted(out.iterdir(), key=lambda p: (p.is_dir(), p.name))
+    width = max((len(p.name) for p in entries), default=0) + 1
+    for p in entries:
+        if p.is_dir():
+            size, name = f"{sum(1 for _ in p.iterdir())} files", p.name + "/"
+        else:
+            size, name = _size(p.stat().st_size), p.name
+        lines.append(f"  {name:<{width}} {size:>9}  {notes.get(p.name, '')}".rstrip())
+    return "\n".join(lines)
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n} B"

@@ -1,0 +1,382 @@
+"""One evolution run: set up, start or resume, evolve block by block, judge the champion.
+
+``train`` is the whole of it, in named steps: ``_setup`` (everything that can be
+checked before the run directory is touched), ``_start`` (a fresh run directory,
+or a checked resume from its newest checkpoint), ``_evolve`` (compile the block of
+generations, then the host loop around it: metrics, history, checkpoints,
+progress, signals) and ``_finish`` (the champion, best.npz, the final judgement,
+summary.json, run.json "finished").  What each file holds: ``quadstep.runs.rundir``.
+
+jax is imported inside functions: on CPU, XLA's device count must be set
+(``quadstep.devices.configure_host_devices``) before the first import of jax.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from quadstep import __version__, devices
+from quadstep.errors import Interrupted, RunError
+from quadstep.runs import checkpoint, progress, rundir
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+    from quadstep.runs.run import Run
+
+
+def train(
+    cfg: Config,
+    seed: int = 0,
+    out: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    checkpoint_every: int | None = None,
+    keep_checkpoints: int = checkpoint.KEEP,
+    plots: bool = True,
+    video: bool = True,
+    n_devices: int | None = None,
+    log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
+    argv: list[str] | None = None,
+) -> Run:
+    """Evolve a gait with ``cfg`` and ``seed``, write the run directory ``out``, return the run.
+
+    Args:
+      cfg: the config (``quadstep.default_config()``).  seed: every random draw of the run.
+      out: the run directory (default ``runs/seed<SEED>-<date-time>``).
+      overwrite: replace a run already in ``out``.  resume: continue the run in ``out``
+        (same cfg and seed; ``ga.generations`` may grow) from its newest good checkpoint,
+        bit for bit as if it had never stopped.
+      checkpoint_every: generations between checkpoints (default: every block of
+        ``ga.generations_per_call``); one is always written at the end and on SIGINT or
+        SIGTERM, after which ``Interrupted`` is raised.
+      keep_checkpoints: checkpoints kept (the newest).
+      plots, video: write the PNG plots, and best.mp4 of the champion.
+      n_devices: devices to shard each generation's episodes over (default: all).
+      log: a ``progress.Reporter``, a mode for one ("auto", "bar", "lines", "quiet"),
+        or any callable taking a line of text.
+      argv: the command line recorded in run.json (default ``sys.argv``).
+
+    Returns:
+      The finished ``Run`` (``quadstep.load(out)``).
+
+    Raises:
+      ConfigError, WorldError, RunError, CheckpointError (all ``QuadstepError``) for bad
+      input, before anything in ``out`` is written; ``Interrupted`` on a signal.
+    """
+    from quadstep.runs.run import load
+
+    own_reporter = isinstance(log, str)
+    reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
+    out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    try:
+        setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints)
+        start = _start(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
+        if not start.finished:
+            state, metrics, run_s = _evolve(setup, start, reporter)
+            _finish(setup, start.meta, state, metrics, run_s, resume, plots, video, reporter)
+    finally:
+        if own_reporter:
+            reporter.close()
+    return load(out)
+
+
+@dataclass
+class _Setup:
+    """What a run is made of, built and checked before the run directory is touched."""
+
+    cfg: Any
+    seed: int
+    out: Path
+    world: Any
+    evolver: Any
+    batch: Any
+    replicated: Any
+    n_dev: int
+    every: int
+    keep: int
+    cfg_dict: dict
+    versions: dict
+
+
+def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Setup:
+    from quadstep.core import config as config_mod
+    from quadstep.core import evolve
+    from quadstep.core import world as world_mod
+
+    config_mod.validate(cfg)
+    if checkpoint_every is not None and checkpoint_every < 1:
+        raise RunError(f"checkpoint_every={checkpoint_every}: must be >= 1 (generations)")
+    if keep < 1:
+        raise RunError(f"keep_checkpoints={keep}: must be >= 1")
+    world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
+    batch, replicated = devices.batch_shardings(n_devices)
+    n_dev = 1 if batch is None else batch.mesh.size
+    episodes = cfg.ga.population * cfg.rollout.n_starts
+    if episodes % n_dev:
+        raise RunError(
+            f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
+            f"make it a multiple of {n_dev} (or pass n_devices=1)"
+        )
+    evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated)
+    every = checkpoint_every or cfg.ga.generations_per_call
+    return _Setup(
+        cfg, seed, out, world, evolver, batch, replicated, n_dev, every, keep,
+        config_mod.to_dict(cfg), rundir.versions(),
+    )  # fmt: skip
+
+
+@dataclass
+class _Start:
+    """Where the run begins: its run.json, the checkpoint it resumes from (or None)."""
+
+    meta: dict
+    ckpt: checkpoint.Checkpoint | None = None
+    resumed: bool = False
+    finished: bool = False
+    fresh: Any = field(default=None, repr=False)
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def _start(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter) -> _Start:
+    """A fresh run directory, or the checked state of the run to resume in it."""
+    import jax
+
+    from quadstep.core import rollout
+
+    fresh = s.evolver.init()
+    if resume:
+        return _resume(s, fresh, argv, log)
+    rundir.prepare(s.out, overwrite)
+    meta = {
+        "seed": s.seed,
+        "argv": argv,
+        "versions": s.versions,
+        "devices": [str(d) for d in jax.local_devices()[: s.n_dev]],
+        "started": _now(),
+        "episode_steps": rollout.n_steps(s.cfg),
+    }
+    # run.json (with the seed) before config.json: a directory with a config.json can be resumed
+    rundir.write_meta(s.out, meta)
+    rundir.write_config(s.out, s.cfg_dict)
+    return _Start(meta, fresh=fresh)
+
+
+def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start:
+    from quadstep.core import config as config_mod
+
+    saved = rundir.open_run(s.out)
+    diff = config_mod.diff(config_mod.to_dict(saved.cfg), s.cfg_dict, ignore=config_mod.EXTENSIBLE)
+    if diff:
+        raise RunError(
+            f"resume={s.out}: these settings differ from the run's config.json (run != given): "
+            f"{'; '.join(diff[:5])}; drop them to resume (only ga.generations may change: it extends "
+            "the run), or start a new run in another out="
+        )
+    if saved.seed != s.seed:
+        raise RunError(f"resume={s.out}: the run has seed {saved.seed}, not {s.seed}; drop seed=")
+    meta, total = saved.meta, s.cfg.ga.generations
+    ck = checkpoint.latest(s.out, fresh, s.cfg_dict, s.seed, s.versions, warn=log)
+    if ck is not None and ck.generation > total:
+        raise RunError(
+            f"resume={s.out}: the run is at generation {ck.generation}, past ga.generations={total}; "
+            "a run can be extended, not shortened below what it has done"
+        )
+    done = ck is not None and ck.generation >= total
+    if meta.get("finished") and done and (s.out / rundir.SUMMARY).is_file():
+        log(f"{s.out} holds a finished run (generation {ck.generation}); nothing to resume")
+        return _Start(meta, ck, resumed=True, finished=True)
+    rundir.remove_temporaries(s.out)
+    was = rundir.saved_generations(s.out)
+    if was != total:
+        log(f"{'extending' if total > was else 'shortening'} {s.out} from {was} to {total} generations")
+        meta.setdefault("extended", []).append({"from": was, "to": total, "time": _now()})
+        rundir.write_config(s.out, s.cfg_dict)
+    meta.setdefault("resumes", []).append({"generation": ck.generation if ck else 0, "argv": argv, "time": _now()})
+    meta.pop("finished", None)
+    return _Start(meta, ck, resumed=True, fresh=fresh)
+
+
+@contextlib.contextmanager
+def deferred_signals(signums: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[list[int]]:
+    """Within the block, SIGINT/SIGTERM are noted (in the yielded list), not raised: the
+    generations in flight finish and the loop checkpoints and stops.  A second one
+    raises KeyboardInterrupt at once.  Only the main thread can install handlers."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+
+    def note(signum, frame):
+        if caught:
+            raise KeyboardInterrupt
+        caught.append(signum)
+
+    old = {sig: signal.signal(sig, note) for sig in signums}
+    try:
+        yield caught
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _evolve(s: _Setup, start: _Start, log: progress.Reporter) -> tuple[Any, list[dict], float]:
+    """Compile the block and run it until ga.generations: (final state, metrics rows, seconds)."""
+    import jax
+    import numpy as np
+
+    from quadstep._mjx import mjx
+    from quadstep.core import evolve
+
+    cfg, out, meta, ck = s.cfg, s.out, start.meta, start.ckpt
+    put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
+    mx = put(mjx.put_model(s.world.model))
+    state = put(evolve.strongly_typed(ck.state) if ck else start.fresh)
+    metrics: list[dict] = list(ck.metrics) if ck else []
+    rundir.write_metrics(out, metrics)
+    rundir.write_meta(out, meta)
+    total, start_gen = np.int32(cfg.ga.generations), int(state.generation)
+    if start_gen >= cfg.ga.generations:
+        log(f"resumed at generation {start_gen}: every generation is done; finishing the run")
+        return state, metrics, 0.0
+    block = _compile(s, mx, state, total, start, log)
+    history = rundir.read_history(out, before=start_gen)
+    loop = _Loop(s, metrics, history, last_ckpt=start_gen)
+    with deferred_signals() as caught, open(out / rundir.METRICS, "a", newline="") as fh:
+        writer = rundir.metrics_appender(fh)
+        t_run = time.perf_counter()
+        while int(state.generation) < cfg.ga.generations:
+            t = time.perf_counter()
+            state, m = block(mx, state, total)
+            loop.record(jax.device_get(m), time.perf_counter() - t, writer)
+            fh.flush()
+            loop.save(state, force=bool(caught))
+            loop.report(log)
+            if caught:
+                raise Interrupted(out, int(state.generation), cfg.ga.generations, caught[0])
+    return state, metrics, time.perf_counter() - t_run
+
+
+def _compile(s: _Setup, mx, state, total, start: _Start, log: progress.Reporter):
+    """The compiled block of generations (the persistent cache has it after a first run)."""
+    from quadstep.core import rollout
+
+    cfg = s.cfg
+    t0 = time.perf_counter()
+    log(f"compiling {cfg.ga.generations_per_call} generations as one call (cached for these shapes)...")
+    block = s.evolver.block.lower(mx, state, total).compile()
+    start.meta["compile_s"] = round(time.perf_counter() - t0, 2)
+    at = int(state.generation)
+    resumed = (
+        f"resumed at generation {at} ({start.ckpt.path.name if start.ckpt else 'no checkpoint yet'}); "
+        if start.resumed
+        else ""
+    )
+    log(
+        f"quadstep {__version__}: seed {s.seed}, population {cfg.ga.population} x {cfg.rollout.n_starts} "
+        f"starts, {cfg.ga.generations} generations of {rollout.n_steps(cfg)} steps on {s.n_dev} "
+        f"device(s); {resumed}compiled in {start.meta['compile_s']:.1f} s -> {s.out}"
+    )
+    return block
+
+
+class _Loop:
+    """The host side of the generation loop: metrics rows, the best-so-far history,
+    checkpoints and progress, after each compiled block."""
+
+    def __init__(self, s: _Setup, metrics: list[dict], history: rundir.History, last_ckpt: int):
+        from quadstep.core import rollout
+
+        self.s, self.metrics, self.history, self.last_ckpt = s, metrics, history, last_ckpt
+        self.steps_per_gen = s.cfg.ga.population * s.cfg.rollout.n_starts * rollout.n_steps(s.cfg)
+        self.gen_walls: list[float] = []
+        self.n = 0
+
+    def record(self, m, wall: float, writer) -> None:
+        """Append the block's rows (metrics.csv, the history of best-so-far genomes)."""
+        import numpy as np
+
+        cfg = self.s.cfg
+        self.n = n = min(cfg.ga.generations_per_call, cfg.ga.generations - int(m.generation[0]))
+        per_gen = wall / n
+        self.gen_walls.append(per_gen)
+        for j in range(n):
+            row = m.row(j)
+            row.update(wall_s=round(per_gen, 4), env_steps_per_s=round(self.steps_per_gen / per_gen))
+            writer.writerow(row)
+            if row["best"] > (self.metrics[-1]["best_ever"] if self.metrics else -np.inf):
+                self.history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
+            self.metrics.append(row)
+        rundir.write_history(self.s.out, self.history)
+
+    def save(self, state, force: bool) -> None:
+        """A checkpoint every ``every`` generations, at the end, and when ``force``d (a signal)."""
+        s, gen = self.s, int(state.generation)
+        if force or gen >= s.cfg.ga.generations or gen - self.last_ckpt >= s.every:
+            checkpoint.save(
+                s.out, state, self.metrics, rundir.METRIC_FIELDS, s.cfg_dict, s.seed, s.versions, keep=s.keep
+            )
+            self.last_ckpt = gen
+
+    def report(self, log: progress.Reporter) -> None:
+        import numpy as np
+
+        total, last = self.s.cfg.ga.generations, self.metrics[-1]
+        left = (total - last["generation"] - 1) * float(np.median(self.gen_walls))
+        log.generations(self.metrics[-self.n :], total, self.steps_per_gen / self.gen_walls[-1], left)
+
+
+def _finish(s: _Setup, meta: dict, state, metrics: list[dict], run_s: float, resume: bool, plots: bool,
+            video: bool, log: progress.Reporter) -> None:  # fmt: skip
+    """Choose the champion, judge it on held-out starts, write best.npz, summary.json, run.json."""
+    import numpy as np
+
+    from quadstep.core import analysis
+    from quadstep.runs import judge
+
+    cfg, out = s.cfg, s.out
+    meta.setdefault("compile_s", 0.0)
+    an = analysis.Analyser(s.world, cfg)
+    log(
+        f"choosing the champion: the best-so-far genomes and the last generation's best "
+        f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"
+    )
+    champion = judge.choose_champion(an, cfg, s.seed, state, rundir.read_history(out))
+    best = champion.pop("best")
+    rundir.write_best(out, best, s.seed)
+    meta.update(
+        run_s=round(run_s + (meta.get("run_s", 0.0) if resume else 0.0), 2),  # a resumed run: both parts
+        generations=cfg.ga.generations,
+        median_env_steps_per_s=round(float(np.median([r["env_steps_per_s"] for r in metrics]))),
+    )
+    log.close()  # the bar ends here; what follows prints plain lines
+    log(
+        f"final evaluation: the best genome from {cfg.success.heldout_starts} held-out starts"
+        + (", and its video" if video else "")
+    )
+    summary = judge.final_evaluation(an, s.seed, best, out, metrics if plots else None, video)
+    summary["champion"] = champion
+    if "error" in summary.get("video", {}):
+        log(f"warning: {summary['video']['error']}")
+    summary["run"] = {k: meta[k] for k in ("compile_s", "run_s", "median_env_steps_per_s")}
+    rundir.write_summary(out, summary)
+    meta["finished"] = _now()
+    rundir.write_meta(out, meta)  # last: a run.json with "finished" marks a complete run
+    h = summary["heldout"]
+    log(
+        f"done in {progress.fmt_time(run_s)}: best E {best.fitness:.1f} (generation {best.generation}; "
+        f"re-run alone {summary['reevaluation']['fitness']:.1f}), held-out success "
+        f"{h['successes']}/{h['starts']}, final distance {h['median_final_distance']:.2f} m "
+        f"(started {s.world.start_distance:.2f} m); wrote {out}"
+    )

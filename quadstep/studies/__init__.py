@@ -1,0 +1,1 @@
+"""Studies over many runs: the paper's reproduction over seeds."""
