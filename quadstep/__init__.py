@@ -16,7 +16,9 @@ Importing quadstep is cheap and imports no jax: the names above load on first
 use.  Before jax loads, XLA must be told how many CPU devices to make (one per
 core, so that a generation is sharded over every core): ``qs.configure_devices()``
 does it, and the first use of a name that needs jax calls it if jax is not loaded
-yet.  Every error raised on purpose is a ``qs.QuadstepError``.
+yet.  ``qs.enable_compilation_cache()`` keeps compiled code on disk
+(~/.cache/quadstep/jax), as the command lines do.  Every error raised on purpose
+is a ``qs.QuadstepError``.
 
 On Linux without a display, MUJOCO_GL defaults to ``egl`` (offscreen rendering,
 Mesa's EGL on CPUs) for videos; it must be set before mujoco is imported, and
@@ -37,6 +39,7 @@ if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY") and "muj
     _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from quadstep.devices import configure_host_devices as configure_devices  # noqa: E402
+from quadstep.devices import enable_compilation_cache  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
 __version__ = "0.1.0"
@@ -50,10 +53,12 @@ _LAZY = {
     "Run": ("quadstep.runs.run", "Run"),
     "Episode": ("quadstep.runs.episode", "Episode"),
     "Reporter": ("quadstep.runs.progress", "Reporter"),
+    "plots": ("quadstep.viz.plots", None),
+    "constants": ("quadstep.constants", None),
 }
 """Public name -> (module, attribute; None for the module itself), imported on first use."""
 
-__all__ = ["QuadstepError", "__version__", "configure_devices", *_LAZY]
+__all__ = ["QuadstepError", "__version__", "configure_devices", "enable_compilation_cache", *_LAZY]
 
 
 def __getattr__(name: str):

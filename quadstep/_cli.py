@@ -84,12 +84,10 @@ def resolve_config(args: argparse.Namespace, base: Any = None, flags: Mapping[st
 
 
 def enable_cache(args: argparse.Namespace) -> None:
-    """Turn on the compilation cache that --cache-dir names (default: ``devices.default_cache_dir``)."""
+    """Turn on the compilation cache that --cache-dir names (``devices.enable_compilation_cache``)."""
     from quadstep import devices
 
-    devices.enable_compilation_cache(
-        devices.default_cache_dir() if args.cache_dir is None else args.cache_dir
-    )
+    devices.enable_compilation_cache(args.cache_dir)
 
 
 def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:

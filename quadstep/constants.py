@@ -18,12 +18,15 @@ J2_NAMES = tuple(f"{leg}_j2" for leg in LEGS)
 FOOT_GEOMS = tuple(f"{leg}_foot" for leg in LEGS)
 FOOT_SITES = FOOT_GEOMS
 
+PAPER_CLIMB_ORDER = ("FR", "FL", "HR", "HL")
+"""The order the paper's creature put its legs onto the step: right-front, left-front,
+right-hind, left-hind."""
+
 CRAWL_ORDER = (HL, FL, HR, FR)
 """Swing order of the crawl (lateral-sequence walk): each leg a quarter cycle
 after the previous one, the gait of most walking quadrupeds."""
 
 TORSO_BODY = "torso"
-TORSO_SITE = "torso"
 GOAL_SITE = "goal"
 STEP_GEOM = "step"
 STEP_EDGE_SITE = "step_edge"

@@ -22,6 +22,8 @@ import os
 import sys
 from pathlib import Path
 
+from quadstep.errors import DeviceError
+
 
 def cpu_count() -> int:
     try:
@@ -47,15 +49,16 @@ def configure_host_devices(n: int | None = None) -> None:
     """Set XLA_FLAGS for n CPU devices (default: one per core) and no YNNPACK
     fusions (see the module docstring), keeping whatever XLA_FLAGS already sets.
 
-    Raises RuntimeError if jax was already imported: the flags would be ignored.
+    Raises DeviceError if jax was already imported: the flags would be ignored.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     wanted = xla_flags(n, flags)
     if wanted == flags:
         return
     if "jax" in sys.modules:
-        raise RuntimeError(
-            "configure_host_devices() must run before jax is imported; set "
+        raise DeviceError(
+            "configure_devices() must run before jax is imported (restart the kernel or process and "
+            "call it first), or set "
             f"XLA_FLAGS='{xla_flags(n)}' in the environment instead"
         )
     os.environ["XLA_FLAGS"] = wanted
@@ -75,10 +78,13 @@ def batch_shardings(n_devices: int | None = None):
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 
 
-def enable_compilation_cache(path: str | None) -> None:
-    """JAX's persistent compilation cache, so a second run of the same shapes skips compiling."""
+def enable_compilation_cache(path: str | Path | None = None) -> None:
+    """JAX's persistent compilation cache in ``path`` (default ``default_cache_dir()``; ''
+    turns it off), so a second run of the same shapes loads its compiled code instead of
+    compiling it again."""
     import jax
 
+    path = default_cache_dir() if path is None else str(path)
     if not path:
         return
     Path(path).mkdir(parents=True, exist_ok=True)

@@ -45,8 +45,12 @@ class TensorBoardMissing(QuadstepError, RuntimeError):
     """TensorBoard logging was asked for, but the ``tensorboard`` extra is not installed."""
 
 
+class DeviceError(QuadstepError, RuntimeError):
+    """The devices cannot be set up as asked (e.g. after jax was imported)."""
+
+
 class BenchError(QuadstepError, ValueError):
-    """A benchmark setting cannot be measured (``quadstep.bench``)."""
+    """A benchmark setting cannot be measured (``quadstep.perf``, ``python -m quadstep.bench``)."""
 
 
 class Interrupted(QuadstepError):

@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from quadstep import train
+import quadstep.train as train  # the command line under test
 from quadstep.core import config
-from quadstep.runs import checkpoint, runner
+from quadstep.runs import checkpoint, rundir
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [
@@ -104,8 +104,8 @@ CASES = [
     (["--set", "world.mjcf={files}/bad_attr.xml"], ["bad_attr.xml does not parse", "'size'", "line 3"]),
     # run options
     (["--checkpoint-every", "0"], ["--checkpoint-every 0: must be >= 1"]),
-    (["--resume", "{files}/no-such-run"], ["no-such-run: no such directory"]),
-    (["--resume", "{files}"], ["holds no run to resume"]),
+    (["--resume", "{files}/no-such-run"], ["no-such-run: no such run directory"]),
+    (["--resume", "{files}"], ["it holds no run (no config.json"]),
 ]
 
 
@@ -143,22 +143,20 @@ def block_state(tiny_evolver):
     ev, mx, rep = tiny_evolver
     state, m = ev.block(mx, jax.device_put(ev.init(), rep), jnp.int32(ev.cfg.ga.generations))
     m = jax.device_get(m)
-    rows = [
-        {**runner.metric_row(m, j), "wall_s": 0.5, "env_steps_per_s": 3200} for j in range(len(m.generation))
-    ]
+    rows = [{**m.row(j), "wall_s": 0.5, "env_steps_per_s": 3200} for j in range(len(m.generation))]
     return jax.device_get(state), rows
 
 
 def _make_run(d: Path, tiny_cfg, block_state, ckpt_cfg=None, versions=None) -> Path:
-    """A run directory as runner.run leaves it after two generations (seed 0)."""
+    """A run directory as quadstep.train leaves it after two generations (seed 0)."""
     state, rows = block_state
     d.mkdir(parents=True)
     cfg_dict = config.to_dict(tiny_cfg)
     (d / "config.json").write_text(json.dumps(cfg_dict, indent=2) + "\n")
     (d / "run.json").write_text(json.dumps({"seed": 0, "started": "2026-12-14T00:00:00+0000"}))
-    runner._write_metrics(d / "metrics.csv", rows)
+    rundir.write_metrics(d, rows)
     checkpoint.save(
-        d, state, rows, runner.METRIC_FIELDS, ckpt_cfg or cfg_dict, 0, versions or runner.versions()
+        d, state, rows, rundir.METRIC_FIELDS, ckpt_cfg or cfg_dict, 0, versions or rundir.versions()
     )
     return d
 
@@ -203,11 +201,11 @@ def test_resume_refuses_a_checkpoint_of_another_config_and_shows_what_differs(
 
 def test_resume_refuses_a_checkpoint_of_another_package_version(tmp_path, tiny_cfg, block_state, capsys):
     d = _make_run(
-        tmp_path / "run", tiny_cfg, block_state, versions={**runner.versions(), "quadstep": "0.0.1"}
+        tmp_path / "run", tiny_cfg, block_state, versions={**rundir.versions(), "quadstep": "0.0.1"}
     )
     before = _snapshot(d)
     rc, err = _main(["--resume", str(d), "--cache-dir", ""], capsys)
-    now = runner.versions()["quadstep"]
+    now = rundir.versions()["quadstep"]
     _assert_refused(rc, err, f"other package versions: quadstep 0.0.1 (checkpoint) != {now} (now)")
     assert _snapshot(d) == before
 

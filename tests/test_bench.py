@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from quadstep import bench
+import quadstep.bench as bench  # the command line under test
 
 TINY = ["--population", "4", "--starts", "2", "--seconds", "0.05", "--repeats", "1", "--nthread", "2"]
 

@@ -13,16 +13,16 @@ import numpy as np
 import pytest
 
 from quadstep.core import config
-from quadstep.runs import checkpoint, runner
+from quadstep.runs import atomic, checkpoint, rundir
 from quadstep.runs.checkpoint import CheckpointError
 
 
 def _rows(m, n0=0):
-    """Metrics rows as runner.run makes them (wall-clock columns made up)."""
+    """Metrics rows as quadstep.train makes them (wall-clock columns made up)."""
     n = len(m.generation)
     rows = []
     for j in range(n):
-        row = runner.metric_row(m, j)
+        row = m.row(j)
         row.update(wall_s=0.125 + j, env_steps_per_s=1000 + n0 + j)
         rows.append(row)
     return rows
@@ -43,12 +43,12 @@ def blocks(tiny_evolver):
 def ctx(tiny_evolver, tiny_cfg):
     """What checkpoint.load checks against: (template, cfg_dict, seed, versions)."""
     ev, _, _ = tiny_evolver
-    return ev.init(), config.to_dict(tiny_cfg), 0, runner.versions()
+    return ev.init(), config.to_dict(tiny_cfg), 0, rundir.versions()
 
 
 def _save(run_dir, state, rows, ctx, **kw):
     _, cfg_dict, seed, vers = ctx
-    return checkpoint.save(run_dir, state, rows, runner.METRIC_FIELDS, cfg_dict, seed, vers, **kw)
+    return checkpoint.save(run_dir, state, rows, rundir.METRIC_FIELDS, cfg_dict, seed, vers, **kw)
 
 
 def _equal_trees(a, b):
@@ -80,8 +80,8 @@ def test_round_trip_is_bit_exact_and_pickle_free(tmp_path, blocks, ctx):
     with np.load(path, allow_pickle=False) as z:
         assert all(z[k].dtype != object for k in z.files)
         meta = json.loads(str(z["meta"]))
-    assert meta["config_hash"] == checkpoint.config_hash(ctx[1])
-    assert meta["versions"]["quadstep"] == runner.versions()["quadstep"]
+    assert meta["config_hash"] == config.digest(ctx[1])
+    assert meta["versions"]["quadstep"] == rundir.versions()["quadstep"]
     assert meta["train_key"] == checkpoint.train_key_data(0)
 
 
@@ -137,7 +137,7 @@ def test_a_checkpoint_of_another_config_says_what_differs(tmp_path, blocks, ctx)
     other = json.loads(json.dumps(cfg_dict))
     other["ga"]["mutation_std"] = 0.2
     other["rollout"]["aggregate"] = "q25"
-    path = checkpoint.save(tmp_path, s1, rows1, runner.METRIC_FIELDS, other, seed, vers)
+    path = checkpoint.save(tmp_path, s1, rows1, rundir.METRIC_FIELDS, other, seed, vers)
     with pytest.raises(CheckpointError, match="another config") as e:
         checkpoint.load(path, template, cfg_dict, seed, vers)
     assert "ga.mutation_std: 0.2 != 0.05" in str(e.value)
@@ -149,7 +149,7 @@ def test_a_checkpoint_of_other_package_versions_is_refused(tmp_path, blocks, ctx
     s1, rows1, _, _ = blocks
     template, cfg_dict, seed, vers = ctx
     path = checkpoint.save(
-        tmp_path, s1, rows1, runner.METRIC_FIELDS, cfg_dict, seed, {**vers, package: "0.0.1"}
+        tmp_path, s1, rows1, rundir.METRIC_FIELDS, cfg_dict, seed, {**vers, package: "0.0.1"}
     )
     with pytest.raises(CheckpointError, match=f"{package} 0.0.1 \\(checkpoint\\) != "):
         checkpoint.load(path, template, cfg_dict, seed, vers)
@@ -158,7 +158,7 @@ def test_a_checkpoint_of_other_package_versions_is_refused(tmp_path, blocks, ctx
 def test_a_checkpoint_of_another_seed_is_refused(tmp_path, blocks, ctx):
     s1, rows1, _, _ = blocks
     template, cfg_dict, _, vers = ctx
-    path = checkpoint.save(tmp_path, s1, rows1, runner.METRIC_FIELDS, cfg_dict, 7, vers)
+    path = checkpoint.save(tmp_path, s1, rows1, rundir.METRIC_FIELDS, cfg_dict, 7, vers)
     with pytest.raises(CheckpointError, match="seed 7, not 0"):
         checkpoint.load(path, template, cfg_dict, 0, vers)
 
@@ -210,7 +210,7 @@ def test_the_newest_good_checkpoint_wins_and_temporaries_are_ignored(tmp_path, b
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
         checkpoint.latest(tmp_path, *ctx, warn=lambda s: None)
 
-    removed = checkpoint.remove_temporaries(tmp_path)
+    removed = rundir.remove_temporaries(tmp_path)
     assert [p.name for p in removed] == [".ckpt-000008.npz.tmp-999"]
 
 
@@ -234,14 +234,14 @@ def test_metrics_rows_must_match_the_generation(tmp_path, blocks, ctx):
 
 def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
     target = tmp_path / "x.bin"
-    checkpoint.atomic_write_bytes(target, b"old")
+    atomic.atomic_write_bytes(target, b"old")
 
     def fail(fh):
         fh.write(b"half of the new")
         raise OSError("disk full")
 
     with pytest.raises(OSError, match="disk full"):
-        checkpoint.atomic_write(target, fail)
+        atomic.atomic_write(target, fail)
     assert target.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.bin"]
 
@@ -249,6 +249,6 @@ def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
 def test_config_diff_names_each_dotted_key():
     a = {"ga": {"population": 8, "strategy": "elitist_ga"}, "world": {"timestep": 0.01}}
     b = {"ga": {"population": 16, "strategy": "elitist_ga"}, "world": {}}
-    assert checkpoint.config_diff(a, b) == ["ga.population: 8 != 16", "world.timestep: 0.01 != (absent)"]
-    assert checkpoint.config_hash(a) == checkpoint.config_hash(json.loads(json.dumps(a)))
-    assert checkpoint.config_hash(a) != checkpoint.config_hash(b)
+    assert config.diff(a, b) == ["ga.population: 8 != 16", "world.timestep: 0.01 != (absent)"]
+    assert config.digest(a) == config.digest(json.loads(json.dumps(a)))
+    assert config.digest(a) != config.digest(b)

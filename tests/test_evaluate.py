@@ -1,4 +1,4 @@
-"""`python -m quadstep.evaluate RUN_DIR` and the pieces notebooks use (load, episode, plots, video)."""
+"""`python -m quadstep.evaluate RUN_DIR` and what notebooks use instead: qs.load(...).episode(...)."""
 
 import json
 
@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from quadstep import evaluate
+import quadstep as qs
+import quadstep.evaluate as evaluate  # the command line under test
+from quadstep.runs.episode import run_episode
 from quadstep.viz import video
 
 PLOTS = ("path.png", "joint2.png", "cpg.png", "gait.png", "torso.png")
@@ -46,10 +48,11 @@ def test_cli_writes_figures_plots_and_videos(evaluated):
 
 
 def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
-    """The command and ``evaluate.episode`` (as a notebook calls it) run the same episode."""
+    """The command and ``Run.episode`` (as a notebook calls it) run the same episode."""
     run_dir, out, _ = evaluated
     fig = json.loads((out / "episode.json").read_text())
-    ep = evaluate.episode(evaluate.load(run_dir), 0, analyser=tiny_analyser)
+    ep = run_episode(qs.load(run_dir), 0, analyser=tiny_analyser)  # Run.episode, with a compiled rollout
+    assert ep.figures()["start"] == fig["start"] and ep.figures()["genome"] == fig["genome"]
     assert fig["final_distance_m"] == pytest.approx(float(ep.summary.final_distance), abs=1e-3)
     assert fig["fitness"] == pytest.approx(float(ep.summary.fitness), rel=1e-3)
     t = ep.trajectory
@@ -59,12 +62,12 @@ def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
 
 
 def test_training_starts_give_back_the_training_fitness(tiny_run, tiny_analyser):
-    run = evaluate.load(tiny_run[0])
+    run = qs.load(tiny_run[0])
     per_start = [
-        float(evaluate.episode(run, k, starts="training", analyser=tiny_analyser).summary.fitness)
+        float(run_episode(run, k, starts="training", analyser=tiny_analyser).summary.fitness)
         for k in range(run.cfg.rollout.n_starts)
     ]
-    assert np.mean(per_start) == pytest.approx(run.best["fitness"], rel=0.05)
+    assert np.mean(per_start) == pytest.approx(run.best.fitness, rel=0.05)
 
 
 def test_native_engine_runs_the_same_gait(evaluated, cache_dir):
@@ -85,10 +88,13 @@ def test_a_genome_file_replaces_the_best(tiny_run, tmp_path):
     g = np.asarray(ann.prior_mean(config.default_config().ann), np.float32)
     np.save(tmp_path / "g.npy", g)
     np.savez(tmp_path / "g.npz", genome=g)
+    run = qs.load(tiny_run[0])
     for f in ("g.npy", "g.npz"):
-        run = evaluate.load(tiny_run[0], genome=tmp_path / f)
-        assert run.genome.shape == (n,) and np.array_equal(run.genome, g)
-        assert run.genome_source.endswith(f) and run.best == {}
+        genome, source = run.genome_of(tmp_path / f)
+        assert genome.shape == (n,) and np.array_equal(genome, g)
+        assert source.endswith(f)
+    champion, source = run.genome_of()
+    assert np.array_equal(champion, run.best_genome) and source.endswith("best.npz")
 
 
 def _bad(tmp_path, tiny_run):
@@ -98,7 +104,7 @@ def _bad(tmp_path, tiny_run):
     np.savez(tmp_path / "other.npz", weights=np.zeros(400, np.float32))
     return {
         "no dir": ([str(tmp_path / "nope")], "no such run directory"),
-        "no run": ([str(tmp_path / "empty")], "no config.json"),
+        "no run": ([str(tmp_path / "empty")], "it holds no run (no config.json"),
         "short genome": ([run_dir, "--genome", str(tmp_path / "short.npy")], "needs 400 floats"),
         "npz without genome": ([run_dir, "--genome", str(tmp_path / "other.npz")], "no array named 'genome'"),
         "start": ([run_dir, "--start", "9"], "choose 0..3"),

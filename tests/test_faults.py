@@ -126,16 +126,16 @@ from pathlib import Path
 
 import numpy as np
 
-from quadstep.runs import checkpoint
+from quadstep.runs.atomic import atomic_write
 
-target, atomic = Path(sys.argv[1]), sys.argv[2] == "atomic"
+target, use_atomic = Path(sys.argv[1]), sys.argv[2] == "atomic"
 big = np.arange(3_000_000, dtype=np.float32)  # 12 MB: a write takes a while
 i = 0
 while True:
     i += 1
     arrays = {"i": np.int64(i), "x": big + i}
-    if atomic:
-        checkpoint.atomic_write(target, lambda fh: np.savez(fh, **arrays))
+    if use_atomic:
+        atomic_write(target, lambda fh: np.savez(fh, **arrays))
     else:
         np.savez(target, **arrays)
 """
@@ -187,10 +187,11 @@ def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
 def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
     """What Ctrl-C does between blocks: noted, not raised; a second one raises at once;
     the handlers are restored afterwards.  SIGTERM is treated alike (exit 143)."""
-    from quadstep.runs import runner
+    from quadstep.errors import Interrupted
+    from quadstep.runs import training
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with runner._deferred_signals() as caught:
+    with training.deferred_signals() as caught:
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.05)  # Python runs the handler between bytecodes
         assert caught == [signal.SIGTERM]
@@ -198,8 +199,8 @@ def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
-    e = runner.Interrupted(Path("runs/x"), 4, 12, signal.SIGTERM)
-    assert e.exit_code == 143 and "resume with: python -m quadstep.train --resume runs/x" in str(e)
+    e = Interrupted(Path("runs/x"), 4, 12, signal.SIGTERM)
+    assert e.exit_code == 143 and "resume=runs/x" in str(e)
 
 
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed

@@ -57,3 +57,18 @@ def test_runs_on_a_tiny_run(path, tiny_run, cache_dir, tmp_path, monkeypatch):
     )
     if "Video(" in "".join(c.source for c in nb.cells if c.cell_type == "code"):
         assert "<video" in html and "base64" in html
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebooks_use_only_the_public_api(path):
+    """``import quadstep as qs`` and its public names; no module of the package's insides."""
+    import re
+
+    import quadstep as qs
+
+    nb = nbformat.read(path, as_version=4)
+    code = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
+    imports = re.findall(r"^\s*(?:from\s+(quadstep\S*)\s+import|import\s+(quadstep\S*))", code, re.M)
+    assert imports and all(m in ("", "quadstep") for pair in imports for m in pair), imports
+    used = set(re.findall(r"\bqs\.(\w+)", code))
+    assert used <= set(qs.__all__), used - set(qs.__all__)

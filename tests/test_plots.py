@@ -108,9 +108,21 @@ def _rows(quartiles: bool):
 def test_fitness_spread_draws_quartiles_when_recorded(tmp_path):
     import matplotlib.image as mpimg
 
-    a = mpimg.imread(plots.fitness_spread(_rows(True), tmp_path / "q.png"))
-    b = mpimg.imread(plots.fitness_spread(_rows(False), tmp_path / "s.png"))  # older metrics.csv
+    a = mpimg.imread(plots.fitness_spread(_rows(True), tmp_path / "q.png", "min"))
+    b = mpimg.imread(plots.fitness_spread(_rows(False), tmp_path / "s.png", "min"))  # older metrics.csv
     assert a.shape == b.shape and np.abs(a - b).sum() > 0
     # metrics.csv rows read back as strings work too
     strings = [{k: str(v) for k, v in r.items()} for r in _rows(True)]
-    assert plots.fitness_spread(strings, tmp_path / "str.png").stat().st_size > 5000
+    assert plots.fitness_spread(strings, tmp_path / "str.png", "mean").stat().st_size > 5000
+
+
+def test_fitness_labels_name_the_configured_aggregate(tmp_path):
+    """fitness.png's axis says what a genome's fitness is: the worst start by default."""
+    from quadstep.core import config
+
+    assert config.default_config().rollout.aggregate == "min"
+    assert plots.aggregate_label("min") == "worst of its starts"
+    assert plots.aggregate_label("mean") == "mean over its starts"
+    assert plots.aggregate_label("q25") == "25th percentile of its starts"
+    rows = [{**r, "best_ever": r["best"]} for r in _rows(True)]
+    assert plots.fitness_curve(rows, tmp_path / "f.png", "q25").stat().st_size > 5000

@@ -51,21 +51,21 @@ def test_a_missing_seed_is_left_out_and_said(tiny_run, cache_dir, tmp_path):
          "--table-only", "--no-native"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
-    assert p.returncode == 1
-    assert "seed 5: no finished run" in p.stdout and "no finished seed" in p.stderr
+    assert p.returncode == 2
+    assert "seed 5: no finished run" in p.stdout and "error: no finished seed" in p.stderr
 
 
 @pytest.mark.parametrize("bad", ["", "a-b", "3-"])
 def test_bad_seeds_are_refused(bad, tmp_path):
-    from quadstep import reproduce
+    from quadstep.studies import reproduction as reproduce
 
     with pytest.raises(ValueError):
         reproduce.parse_seeds(bad)
 
 
 def test_a_finished_seed_is_kept_extended_or_refused_by_its_config(tiny_run):
-    from quadstep import reproduce
     from quadstep.core import config
+    from quadstep.studies import reproduction as reproduce
 
     run_dir = tiny_run[0]
     cfg = config.load(run_dir / "config.json")

@@ -30,7 +30,13 @@ class Evaluation(NamedTuple):
 
     @property
     def success(self) -> np.ndarray:
+        """(n,) bool: each episode crossed the step and reached the goal upright."""
         return success.episode_success(self.summary)
+
+    def climb_orders(self) -> list[tuple[str, ...]]:
+        """Per episode, the legs in the order their feet first stood on the step's top
+        (contact with its face is not climbing); legs that never did are left out."""
+        return [success.order_from_first_steps(f) for f in np.asarray(self.summary.foot_on_step)]
 
 
 class Analyser:
@@ -65,10 +71,3 @@ class Analyser:
         keys = evolve.run_keys(seed)
         _, k_starts, _ = evolve.generation_keys(keys, generation)
         return rollout.sample_starts(self.world, self.cfg, k_starts, self.cfg.rollout.n_starts)
-
-    def fitness(self, genome, starts: rollout.Start) -> tuple[float, np.ndarray]:
-        """(aggregate E, per-start E) of a genome from these starts."""
-        ev = self.evaluate(genome, starts)
-        per = ev.summary.fitness
-        agg = float(rollout.aggregate(self.cfg, jnp.asarray(per)[None])[0])
-        return agg, per

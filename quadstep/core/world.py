@@ -10,6 +10,7 @@ quarter of leg B" holds whatever leg the MJCF describes.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,13 +92,9 @@ class World:
     def start_distance(self) -> float:
         return float(np.linalg.norm(self.goal[:2] - self.start_pos[:2]))
 
-    def ids(self, objtype: mujoco.mjtObj, names) -> np.ndarray:
+    def ids(self, objtype: mujoco.mjtObj, names: Sequence[str]) -> np.ndarray:
+        """MuJoCo ids (n,) of the named objects of a type (-1 where a name is unknown)."""
         return np.array([mujoco.mj_name2id(self.model, objtype, n) for n in names])
-
-    @property
-    def j1_qpos_adr(self) -> np.ndarray:
-        jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J1_NAMES)
-        return self.model.jnt_qposadr[jid]
 
     @property
     def j1_limit(self) -> np.ndarray:
@@ -106,12 +103,8 @@ class World:
         return self.model.jnt_range[jid, 1].copy()
 
     @property
-    def j2_qpos_adr(self) -> np.ndarray:
-        jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J2_NAMES)
-        return self.model.jnt_qposadr[jid]
-
-    @property
     def foot_geoms(self) -> np.ndarray:
+        """Geom ids of the feet (4,), in leg order FL, FR, HL, HR."""
         return self.ids(mujoco.mjtObj.mjOBJ_GEOM, C.FOOT_GEOMS)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from quadstep.errors import RunError
 
 if TYPE_CHECKING:
+    from quadstep.core.analysis import Analyser
     from quadstep.core.rollout import Start, Summary, Trajectory
     from quadstep.runs.run import Run
 
@@ -170,13 +171,15 @@ def run_episode(
     engine: str = "mjx",
     seconds: float | None = None,
     genome: str | Path | np.ndarray | None = None,
+    analyser: Analyser | None = None,
 ) -> Episode:
     """Run a genome for one episode from start ``start`` of ``starts`` on ``engine``.
 
     genome: the run's champion (best.npz) by default, or a genome file (.npz with
     "genome", or .npy), or an array (G,).  seconds: episode length (default the run's
     rollout.episode_seconds).  On MJX the jitted analysis rollout is the one training's
-    final evaluation used (same config), so the persistent compilation cache usually has it.
+    final evaluation used (same config), so the persistent compilation cache usually has
+    it; ``analyser``: another compiled ``Analyser`` of the same config to use instead.
     """
     import jax
 
@@ -198,7 +201,7 @@ def run_episode(
     one = jax.tree.map(lambda x: x[start : start + 1], all_starts)
     t0 = time.perf_counter()
     if engine == "mjx":
-        an = run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg)
+        an = analyser or (run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg))
         ev = an.evaluate(g, one)
     else:
         from quadstep.core import native

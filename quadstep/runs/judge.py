@@ -108,7 +108,6 @@ def final_evaluation(
     import numpy as np
 
     from quadstep.core import rollout
-    from quadstep.core import success as success_mod
     from quadstep.viz import plots as plots_mod
 
     world, cfg = an.world, an.cfg
@@ -117,9 +116,7 @@ def final_evaluation(
     held = an.evaluate(best.genome, an.heldout_starts(seed))
     ok = held.success
     # the order the feet first stood on the step's top (contact with its face is not climbing)
-    orders = [
-        "-".join(success_mod.order_from_first_steps(held.summary.foot_on_step[i])) for i in range(len(ok))
-    ]
+    orders = ["-".join(order) for order in held.climb_orders()]
     summary = {
         "best_fitness": best.fitness,
         "best_generation": best.generation,
@@ -152,8 +149,8 @@ def final_evaluation(
     }
     pick = int(np.argmax(ok)) if ok.any() else 0
     if metrics:
-        plots_mod.fitness_curve(metrics, out / "fitness.png")
-        plots_mod.fitness_spread(metrics, out / "fitness_spread.png")
+        plots_mod.fitness_curve(metrics, out / "fitness.png", cfg.rollout.aggregate)
+        plots_mod.fitness_spread(metrics, out / "fitness_spread.png", cfg.rollout.aggregate)
         plots_mod.path_top_view(
             world,
             held.trajectory.pos,

@@ -21,10 +21,11 @@ from quadstep.errors import RunError
 from quadstep.runs import rundir
 
 if TYPE_CHECKING:
-    from quadstep.core.analysis import Analyser
+    from quadstep.core.analysis import Analyser, Evaluation
     from quadstep.core.config import Config
     from quadstep.core.world import World
     from quadstep.runs.episode import Episode
+    from quadstep.studies.reproduction import Judgement
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,30 @@ class Run:
         if g.shape != (n,) or not np.isfinite(g).all():
             raise RunError(f"genome: an array of {n} finite floats, not {g.shape} {g.dtype}")
         return g.astype(np.float32), "array"
+
+    def heldout(self, engine: str = "mjx", genome: str | Path | np.ndarray | None = None) -> Evaluation:
+        """The champion (or ``genome``) from every held-out start of the seed
+        (``success.heldout_starts``, a key training never used), recorded: an ``Evaluation``
+        with summary fields (n,), trajectory fields (n, T, ...) and ``success`` (n,)."""
+        from quadstep.runs.episode import ENGINES, starts_of
+
+        g, _ = self.genome_of(genome)
+        starts = starts_of(self, "heldout")
+        if engine == "mjx":
+            return self.analyser().evaluate(g, starts)
+        if engine == "native":
+            from quadstep.core import native
+
+            return native.evaluate(self.world, self.cfg, g, starts, record=True)
+        raise RunError(f"engine={engine!r}: choose one of {', '.join(ENGINES)}")
+
+    def judge(self, native: bool = True) -> Judgement:
+        """Judge the finished run as the paper's reproduction does (``studies.reproduction.judge``):
+        success from the held-out starts in MJX (and native MuJoCo), the first successful
+        generation, the climbing order, the front/hind joint-2 ratio."""
+        from quadstep.studies.reproduction import judge
+
+        return judge(self, native)
 
     def episode(
         self,

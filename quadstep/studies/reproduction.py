@@ -33,8 +33,9 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
+from quadstep import constants as C
 from quadstep.errors import RunError
 from quadstep.runs import atomic, rundir
 
@@ -47,8 +48,7 @@ if TYPE_CHECKING:
 
 WALL = "wall.json"
 """A seed's wall-clock seconds over all its training parts (beside its run files)."""
-PAPER_ORDER = ("FR", "FL", "HR", "HL")
-"""The paper saw right-front, left-front, right-hind, left-hind."""
+PAPER_ORDER = C.PAPER_CLIMB_ORDER
 
 COLUMNS = (
     ("seed", "seed"),
@@ -139,15 +139,31 @@ def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, pla
     return wall
 
 
-def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict[str, Any], Evaluation, World]:
-    """The table row of a finished run, its held-out MJX evaluation and its world (for figures)."""
+class Judgement(NamedTuple):
+    """A finished run judged as the reproduction does.
+
+    row: the table's row (``COLUMNS``); heldout: the champion's MJX ``Evaluation`` from
+    every held-out start (summary (n,), trajectory (n, T, ...)).
+    """
+
+    row: dict[str, Any]
+    heldout: Evaluation
+
+    def text(self) -> str:
+        """The row as aligned 'label  value' lines."""
+        shares = ("success_mjx", "success_native", "paper_order_share")
+        cell = lambda c: fmt_share(self.row.get(c)) if c in shares else fmt(self.row.get(c))  # noqa: E731
+        return "\n".join(f"{label:32s} {cell(c)}" for c, label in COLUMNS)
+
+
+def judge(run: Run, native: bool = True) -> Judgement:
+    """Judge a finished run's champion from its seed's held-out starts, in MJX (and, with
+    ``native``, in native MuJoCo); find its first successful generation and its climbing order."""
     import numpy as np
 
     from quadstep.core import success
-    from quadstep.runs.run import load
     from quadstep.viz import plots
 
-    run = load(run_dir)
     an = run.analyser()
     starts = an.heldout_starts(run.seed)
     held = an.evaluate(run.best_genome, starts)
@@ -158,33 +174,28 @@ def judge_seed(run_dir: Path, native_too: bool) -> tuple[dict[str, Any], Evaluat
         "succeeded": bool(ok.mean() >= run.cfg.success.rate),
         "median_final_distance_m": float(np.median(held.summary.final_distance)),
         "best_fitness": run.best.fitness,
+        "success_native": None,
     }
-    if native_too:
-        from quadstep.core import native
+    if native:
+        from quadstep.core import native as native_mod
 
-        nat = native.evaluate(run.world, run.cfg, run.best_genome, starts)
+        nat = native_mod.evaluate(run.world, run.cfg, run.best_genome, starts)
         row["success_native"] = float(success.episode_success(nat.summary).mean())
-    else:
-        row["success_native"] = None
     row["first_success_generation"] = first_success_generation(run, an, starts)
-    orders = [success.order_from_first_steps(held.summary.foot_on_step[i]) for i in range(len(ok)) if ok[i]]
+    orders = [o for o, good in zip(held.climb_orders(), ok, strict=True) if good]
+    row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)
     if orders:
         common, _ = collections.Counter(orders).most_common(1)[0]
         row["climb_order"] = "-".join(common)
         row["paper_order_share"] = sum(o == PAPER_ORDER for o in orders) / len(orders)
-        ratios = [
-            plots.amplitude_ratio(held.trajectory.qpos_joints[i], held.trajectory.active[i])
-            for i in range(len(ok))
-            if ok[i]
-        ]
+        t = held.trajectory
+        ratios = [plots.amplitude_ratio(t.qpos_joints[i], t.active[i]) for i in np.nonzero(ok)[0]]
         row["front_hind_j2_ratio"] = float(np.median(ratios))
-    else:
-        row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)
     try:
-        row["wall_s"] = json.loads((run_dir / WALL).read_text())["wall_s"]
+        row["wall_s"] = json.loads((run.dir / WALL).read_text())["wall_s"]
     except FileNotFoundError:
         row["wall_s"] = run.meta.get("compile_s", 0) + run.meta.get("run_s", 0)
-    return row, held, run.world
+    return Judgement(row, held)
 
 
 def first_success_generation(run: Run, an: Analyser, starts: Start) -> int | None:
@@ -303,6 +314,7 @@ def reproduce(
     and the figures in out; return the table's rows.  RunError before any training if a
     seed's directory holds a run of another config, or no seed has a finished run."""
     from quadstep.core import config as config_mod
+    from quadstep.runs.run import load
 
     out = Path(out)
     if not table_only:
@@ -317,7 +329,9 @@ def reproduce(
         if not rundir.is_finished(d):
             log(f"seed {seed}: no finished run in {d}; left out of the table")
             continue
-        row, helds[seed], worlds[seed] = judge_seed(d, native_too=native)
+        run = load(d)
+        row, helds[seed] = judge(run, native)
+        worlds[seed] = run.world
         rows.append(row)
         log(
             f"seed {seed}: success {row['success_mjx']:.0%} (native {fmt(row['success_native'])}), "

@@ -21,8 +21,18 @@ from quadstep import constants as C  # noqa: E402
 COLORS = {"FL": "tab:blue", "FR": "tab:orange", "HL": "tab:green", "HR": "tab:red"}
 
 
-def fitness_curve(metrics: Sequence[dict], path: str | Path) -> Path:
-    """Plot per-generation fitness from metrics rows (dicts with generation, best, mean, std, best_ever)."""
+def aggregate_label(aggregate: str) -> str:
+    """What a genome's fitness is, in words, for ``rollout.aggregate`` ("min", "mean", "qNN")."""
+    if aggregate == "min":
+        return "worst of its starts"
+    if aggregate == "mean":
+        return "mean over its starts"
+    return f"{aggregate[1:]}th percentile of its starts"
+
+
+def fitness_curve(metrics: Sequence[dict], path: str | Path, aggregate: str) -> Path:
+    """Plot per-generation fitness from metrics rows (dicts with generation, best, mean, std,
+    best_ever); ``aggregate``: how each genome's starts became its fitness (``rollout.aggregate``)."""
     g = np.array([m["generation"] for m in metrics])
     best = np.array([m["best"] for m in metrics])
     mean = np.array([m["mean"] for m in metrics])
@@ -34,7 +44,7 @@ def fitness_curve(metrics: Sequence[dict], path: str | Path) -> Path:
     ax.plot(g, best, color="tab:orange", lw=1.2, label="best of generation")
     ax.plot(g, ever, color="black", lw=1.0, ls="--", label="best so far")
     ax.set_xlabel("generation")
-    ax.set_ylabel("fitness E (eq. 9, mean over starts)")
+    ax.set_ylabel(f"fitness E (eq. 9, {aggregate_label(aggregate)})")
     ax.set_title("Evolution of fitness")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
@@ -321,12 +331,12 @@ def torso_motion(
     return _save(fig, path)
 
 
-def fitness_spread(metrics: Sequence[dict], path: str | Path) -> Path:
+def fitness_spread(metrics: Sequence[dict], path: str | Path, aggregate: str) -> Path:
     """The population's fitness per generation: worst-to-best range, quartiles, median, best.
 
     metrics rows need generation, best and mean; with worst, q25, median and q75
     (recorded since they were added to metrics.csv) the spread is drawn as
-    bands, otherwise as mean ± std.
+    bands, otherwise as mean ± std.  ``aggregate``: as in ``fitness_curve``.
     """
     g = np.array([float(m["generation"]) for m in metrics])
     col = lambda k: np.array([float(m[k]) for m in metrics])  # noqa: E731
@@ -343,7 +353,7 @@ def fitness_spread(metrics: Sequence[dict], path: str | Path) -> Path:
         ax.plot(g, mean, color="tab:blue", lw=1.5, label="mean")
     ax.plot(g, col("best"), color="tab:orange", lw=1.2, label="best")
     ax.set_xlabel("generation")
-    ax.set_ylabel("fitness E")
+    ax.set_ylabel(f"fitness E (eq. 9, {aggregate_label(aggregate)})")
     ax.set_title("Population fitness spread per generation")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)

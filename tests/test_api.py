@@ -1,0 +1,80 @@
+"""The public face: ``import quadstep as qs`` is cheap, every name is documented, one error family."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import quadstep as qs
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_importing_quadstep_imports_no_jax_and_names_load_on_first_use():
+    code = (
+        "import sys, quadstep as qs\n"
+        "assert 'jax' not in sys.modules, 'import quadstep imported jax'\n"
+        "assert sorted(qs.__all__) == sorted(set(qs.__all__))\n"
+        "cfg = qs.default_config()\n"
+        "import os; assert 'xla_force_host_platform_device_count' in os.environ.get('XLA_FLAGS', '')\n"
+        "print('ok')\n"
+    )
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(Path.home())}
+    p = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
+
+
+@pytest.mark.parametrize("name", sorted(set(qs.__all__) - {"__version__"}))
+def test_every_public_name_has_a_docstring(name):
+    obj = getattr(qs, name)
+    assert (obj.__doc__ or "").strip(), name
+
+
+def test_the_run_and_episode_methods_are_documented_and_typed():
+    import inspect
+
+    for cls in (qs.Run, qs.Episode, qs.Config):
+        for attr, member in vars(cls).items():
+            if attr.startswith("_"):
+                continue
+            fn = member.fget if isinstance(member, property) else getattr(member, "func", member)
+            if not callable(fn):
+                continue
+            assert (fn.__doc__ or "").strip(), f"{cls.__name__}.{attr}"
+            assert "return" in inspect.get_annotations(fn) or attr == "row", f"{cls.__name__}.{attr}"
+
+
+def test_config_replace_takes_dotted_keys_and_errors_are_quadstep_errors():
+    cfg = qs.default_config().replace(**{"ga.population": 64})
+    assert cfg.ga.population == 64 and qs.default_config().ga.population == 128
+    assert cfg.override(["ga.elites=4"]).ga.elites == 4
+    with pytest.raises(qs.QuadstepError, match="Did you mean 'ga.population'"):
+        cfg.replace(**{"ga.populaton": 3})
+    with pytest.raises(qs.QuadstepError, match="no such run directory"):
+        qs.load(ROOT / "no-such-run")
+
+
+def test_train_is_the_function_even_after_the_command_line_is_imported(monkeypatch):
+    """``quadstep.train`` is also the command line's module; importing that keeps qs.train callable."""
+    import quadstep.train as cli
+    from quadstep.runs import training
+
+    seen = []
+    monkeypatch.setattr(training, "train", lambda *a, **k: seen.append((a, k)) or "run")
+    assert qs.train is cli and qs.train("cfg", seed=1) == "run" and seen == [(("cfg",), {"seed": 1})]
+
+
+def test_train_returns_the_run_it_wrote(tiny_run):
+    """qs.load reads what the command line wrote: typed fields, no jax arrays."""
+    import numpy as np
+
+    run = qs.load(tiny_run[0])
+    assert run.finished and run.seed == 3
+    assert run.best_genome.shape == (run.cfg.ann.n_genes,) and run.best_genome.dtype == np.float32
+    assert [r["generation"] for r in run.metrics] == list(range(run.cfg.ga.generations))
+    assert run.summary["heldout"]["starts"] == run.cfg.success.heldout_starts
+    assert run.best.fitness == run.summary["best_fitness"]
+    assert run.best.generation in [g for g, _, _ in run.history]  # the champion was a best-so-far record
