@@ -40,8 +40,20 @@ def parser(prog: str, description: str, epilog: str | None = None) -> argparse.A
     )
 
 
+def add_set_option(p: argparse.ArgumentParser, example: str = "rollout.n_starts=8") -> None:
+    """--set KEY=VALUE (repeatable): a config field, as ``Config.override`` reads it."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override a config field, e.g. --set {example} (repeatable)",
+    )
+
+
 def add_config_options(p: argparse.ArgumentParser, *, config_help: str | None = None) -> None:
-    """--config FILE and --set KEY=VALUE (repeatable), as ``resolve_config`` reads them."""
+    """--config FILE and --set KEY=VALUE, as ``resolve_config`` reads them."""
     p.add_argument(
         "--config",
         default=None,
@@ -49,14 +61,7 @@ def add_config_options(p: argparse.ArgumentParser, *, config_help: str | None = 
         or "JSON config file to start from (e.g. a run's config.json; default: the built-in defaults, "
         "which python -m quadstep.train --list-keys prints); the flags and --set apply on top",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set rollout.n_starts=8 (repeatable)",
-    )
+    add_set_option(p)
 
 
 def add_cache_option(p: argparse.ArgumentParser) -> None:
@@ -102,6 +107,7 @@ __all__ = [
     "QuadstepError",
     "add_cache_option",
     "add_config_options",
+    "add_set_option",
     "enable_cache",
     "error",
     "parser",

@@ -65,14 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="persistent compilation cache (default: a fresh temporary one, so that 'cold' is cold)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, as for quadstep.train (e.g. world.iterations=2)",
-    )
+    _cli.add_set_option(p, example="world.iterations=2")
     p.add_argument("--quick", action="store_true", help="a small smoke run: population 32, 1 s, 2 repeats")
     p.add_argument("--json", dest="json_path", default=None, metavar="FILE", help="also write the results")
     _add_tuning_options(p)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from quadstep.errors import DeviceError
 
@@ -64,7 +65,7 @@ def configure_host_devices(n: int | None = None) -> None:
     os.environ["XLA_FLAGS"] = wanted
 
 
-def batch_shardings(n_devices: int | None = None):
+def batch_shardings(n_devices: int | None = None) -> tuple[Any, Any]:
     """(batch, replicated) NamedShardings over the first n local devices, or
     (None, None) when there is one device (nothing to split)."""
     import jax

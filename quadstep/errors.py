@@ -13,6 +13,7 @@ Imports nothing heavy: ``import quadstep.errors`` costs no jax.
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Mapping
 
@@ -60,7 +61,7 @@ class Interrupted(QuadstepError):
     (ga.generations), signum; ``exit_code`` is 128 + signum, as a shell reports it.
     """
 
-    def __init__(self, out, generation: int, total: int, signum: int):
+    def __init__(self, out: str | os.PathLike, generation: int, total: int, signum: int):
         self.out, self.generation, self.total, self.signum = out, generation, total, signum
         super().__init__(
             f"interrupted at generation {generation}/{total}, checkpoint written; "

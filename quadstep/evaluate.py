@@ -61,14 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-video", action="store_true", help="skip episode.mp4")
     p.add_argument("--gif", action="store_true", help="also write episode.gif (smaller, for READMEs)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set video.width=1280 --set video.height=720",
-    )
+    _cli.add_set_option(p, example="video.width=1280 --set video.height=720")
     _cli.add_cache_option(p)
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     return p

@@ -19,6 +19,7 @@ import sys
 import time
 import types
 from pathlib import Path
+from typing import Any
 
 from quadstep import _cli, devices
 from quadstep.errors import Interrupted, QuadstepError, RunError
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def resolve_config(args, base=None):
+def resolve_config(args: argparse.Namespace, base: Any = None) -> Any:
     """The config of args: --config (or ``base``, or the defaults), then the flags, then --set."""
     flags = {
         "ga.population": args.population,
@@ -118,7 +119,7 @@ def resolve_config(args, base=None):
     return _cli.resolve_config(args, base, flags)
 
 
-def _plan(args) -> tuple:
+def _plan(args: argparse.Namespace) -> tuple[Any, int, Path]:
     """(config, seed, run directory) of the command line; --resume reads them from the run."""
     from quadstep.runs import rundir
 

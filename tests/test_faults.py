@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from quadstep._mjx import mjx
-from quadstep.core import ann
+from quadstep.core import ann, evolve
 from quadstep.runs import checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,7 +57,7 @@ def test_an_unstable_episode_stops_at_the_blow_up_and_scores_the_worst(
     """Per episode (analysis path, same compiled rollout): finite records, frozen from the
     step the physics blew up, fitness 0 (every stable episode scores > 0)."""
     genome = ann.prior_mean(tiny_cfg.ann)
-    starts = tiny_analyser.heldout_starts(0)
+    starts = evolve.run_starts(tiny_analyser.world, tiny_analyser.cfg, 0, "heldout")
     calm = tiny_analyser.evaluate(genome, starts)
     assert not calm.summary.unstable.any() and (calm.summary.fitness > 0).all()
 

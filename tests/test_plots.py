@@ -62,9 +62,11 @@ def test_pitch_is_nose_up_positive():
 @pytest.fixture(scope="module")
 def prior_episode(tiny_analyser, tiny_cfg):
     """The prior genome (a crawl from generation 0) from held-out start 0, on MJX."""
-    from quadstep.core import ann
+    from quadstep.core import ann, evolve
 
-    ev = tiny_analyser.evaluate(ann.prior_mean(tiny_cfg.ann), tiny_analyser.heldout_starts(0))
+    ev = tiny_analyser.evaluate(
+        ann.prior_mean(tiny_cfg.ann), evolve.run_starts(tiny_analyser.world, tiny_analyser.cfg, 0, "heldout")
+    )
     return ev.summary, ev.trajectory
 
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadstep.core import evolve, rollout, success
+from quadstep.core import rollout, success
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
@@ -51,7 +51,8 @@ class Analyser:
         one = rollout.make_rollout(world, cfg, record=True)
         self._run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
 
-    def evaluate(self, genome, starts: rollout.Start) -> Evaluation:
+    def evaluate(self, genome: np.ndarray | jax.Array, starts: rollout.Start) -> Evaluation:
+        """The genome (G,) from each of k <= n starts: summary fields (k,), trajectory (k, T, ...)."""
         k = int(starts.qpos.shape[0])
         if k > self.n:
             raise ValueError(f"{k} starts but this Analyser was built for at most {self.n}")
@@ -60,14 +61,3 @@ class Analyser:
         s, t = self._run(self.mx, jnp.asarray(genome, jnp.float32), padded)
         cut = lambda x: np.asarray(x)[:k]  # noqa: E731
         return Evaluation(jax.tree.map(cut, s), jax.tree.map(cut, t))
-
-    def heldout_starts(self, seed: int) -> rollout.Start:
-        """The held-out starts of a seed: from its ``heldout`` key, never used in training."""
-        keys = evolve.run_keys(seed)
-        return rollout.sample_starts(self.world, self.cfg, keys.heldout, self.cfg.success.heldout_starts)
-
-    def training_starts(self, seed: int, generation: int) -> rollout.Start:
-        """The K starts a generation of a seed was scored from."""
-        keys = evolve.run_keys(seed)
-        _, k_starts, _ = evolve.generation_keys(keys, generation)
-        return rollout.sample_starts(self.world, self.cfg, k_starts, self.cfg.rollout.n_starts)

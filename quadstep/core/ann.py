@@ -5,7 +5,7 @@ Layers: 7 inputs -> 16 hidden -> 16 outputs, each hidden and output unit
     f(s) = 1 / (1 + exp(-s / T)),   T = 0.2                                  (6)
 
 of the weighted sum s of its inputs plus a bias.  Outputs in pairs set CPG i
-(order of ``quadstep.cpg``):
+(order of ``quadstep.core.cpg``):
 
     Feed_i = 3 O_2i - 1.5        (7)        b_i = 7 O_2i+1 + 1        (8)
 

@@ -42,6 +42,7 @@ from quadstep.core import ann, rollout
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
+    from quadstep.core.world import World
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,9 @@ class ElitistGA(PopulationBasedAlgorithm):
     """Elitist GA: keep the best ``num_elites``; tournament, uniform crossover,
     Gaussian mutation for the rest.  evosax interface (minimises)."""
 
-    def __init__(self, population_size: int, solution, num_elites: int = 8, tournament_size: int = 3):
+    def __init__(
+        self, population_size: int, solution: jax.Array, num_elites: int = 8, tournament_size: int = 3
+    ):
         super().__init__(population_size, solution)
         if not 0 <= num_elites < population_size:
             raise ValueError(f"ga.elites={num_elites} must be in [0, population={population_size})")
@@ -166,7 +169,7 @@ STRATEGIES = {
 """Strategy names for ``ga.strategy``; all but elitist_ga are evosax's own."""
 
 
-def make_strategy(cfg: GAConfig, n_genes: int):
+def make_strategy(cfg: GAConfig, n_genes: int) -> tuple[Any, Any]:
     """(strategy, params) for cfg.strategy; ValueError naming the valid ones."""
     if cfg.strategy not in STRATEGIES:
         near = difflib.get_close_matches(cfg.strategy, STRATEGIES, n=1)
@@ -246,6 +249,7 @@ class Keys(NamedTuple):
 
 
 def run_keys(seed: int) -> Keys:
+    """The run's named keys, split from ``jax.random.key(seed)``."""
     return Keys(*jax.random.split(jax.random.key(seed), 4))
 
 
@@ -273,10 +277,35 @@ def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndar
     return np.stack(g), np.array(f, np.float32), np.array(gen, np.int32)
 
 
-def generation_keys(keys: Keys, generation) -> tuple[jax.Array, jax.Array, jax.Array]:
+def generation_keys(keys: Keys, generation: int | jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(ask, starts, tell) keys of one generation."""
     k_ask, k_starts, k_tell = jax.random.split(jax.random.fold_in(keys.train, generation), 3)
     return k_ask, k_starts, k_tell
+
+
+START_SETS = ("training", "heldout", "validation")
+"""The start sets of a run, each from its own key: "training" (a generation's
+``rollout.n_starts``), "heldout" (``success.heldout_starts``, the judgement's),
+"validation" (``ga.champion_starts``, the champion's choice)."""
+
+
+def run_starts(
+    world: World, cfg: Config, keys: Keys | int, which: str, generation: int | jax.Array = 0
+) -> rollout.Start:
+    """One of a run's start sets (``START_SETS``), from the run's keys (or its seed).
+
+    generation: whose training starts ("training" only).  Returns a ``rollout.Start``
+    with a leading axis of the set's size.
+    """
+    keys = run_keys(keys) if isinstance(keys, int) else keys
+    if which == "training":
+        _, k_starts, _ = generation_keys(keys, generation)
+        return rollout.sample_starts(world, cfg, k_starts, cfg.rollout.n_starts)
+    if which == "heldout":
+        return rollout.sample_starts(world, cfg, keys.heldout, cfg.success.heldout_starts)
+    if which == "validation":
+        return rollout.sample_starts(world, cfg, keys.validation, cfg.ga.champion_starts)
+    raise ValueError(f"start set {which!r}: choose one of {', '.join(START_SETS)}")
 
 
 class Evolver:
@@ -288,7 +317,7 @@ class Evolver:
     state and stacked GenMetrics.
     """
 
-    def __init__(self, world, cfg: Config, seed: int, sharding=None, replicated=None):
+    def __init__(self, world: World, cfg: Config, seed: int, sharding: Any = None, replicated: Any = None):
         self.world, self.cfg = world, cfg
         self.replicated = replicated
         self.keys = run_keys(seed)
@@ -316,9 +345,9 @@ class Evolver:
         )
         return strongly_typed(es)
 
-    def starts(self, generation) -> rollout.Start:
-        _, k_starts, _ = generation_keys(self.keys, generation)
-        return rollout.sample_starts(self.world, self.cfg, k_starts, self.cfg.rollout.n_starts)
+    def starts(self, generation: int | jax.Array) -> rollout.Start:
+        """The generation's training starts (K = ``rollout.n_starts``)."""
+        return run_starts(self.world, self.cfg, self.keys, "training", generation)
 
     def _generation(self, mx, es: EvolveState) -> tuple[EvolveState, GenMetrics]:
         k_ask, _, k_tell = generation_keys(self.keys, es.generation)

@@ -46,8 +46,6 @@ VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax")
 """Package versions that must match for a resumed run to continue bit for bit."""
 
 
-
-
 # ----------------------------------------------------------------------------- state <-> arrays
 
 
@@ -57,7 +55,7 @@ def _key_str(path) -> str:
     return jax.tree_util.keystr(path).lstrip(".")
 
 
-def flatten_state(state) -> dict[str, np.ndarray]:
+def flatten_state(state: Any) -> dict[str, np.ndarray]:
     """{'state.<path>': array} for every leaf of a pytree (fetched to the host)."""
     import jax
 
@@ -65,7 +63,7 @@ def flatten_state(state) -> dict[str, np.ndarray]:
     return {f"state.{_key_str(p)}": np.asarray(x) for p, x in leaves}
 
 
-def restore_state(arrays: dict[str, np.ndarray], template, where: str = "checkpoint"):
+def restore_state(arrays: dict[str, np.ndarray], template: Any, where: str = "checkpoint") -> Any:
     """The pytree ``template`` with its leaves replaced by ``arrays`` (from flatten_state).
 
     Every leaf must be present with the template's shape and dtype; the leaves
@@ -149,7 +147,7 @@ def train_key_data(seed: int) -> list[int]:
 
 def save(
     run_dir: str | Path,
-    state,
+    state: Any,
     metrics: list[dict],
     fields: tuple[str, ...],
     cfg_dict: dict,
@@ -231,6 +229,7 @@ def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
     """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
     from quadstep.core import config
+
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}; this reads {FORMAT}")
     saved_v = meta.get("versions", {})
@@ -261,7 +260,7 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
         )
 
 
-def load(path: str | Path, template, cfg_dict: dict, seed: int, versions: dict[str, str]) -> Checkpoint:
+def load(path: str | Path, template: Any, cfg_dict: dict, seed: int, versions: dict[str, str]) -> Checkpoint:
     """Read and check one checkpoint against this run's template state, config, seed, versions."""
     path = Path(path)
     arrays, meta = read(path)
@@ -280,7 +279,7 @@ def _checked(arrays, meta, path: Path, template, cfg_dict, seed, versions) -> Ch
 
 def latest(
     run_dir: str | Path,
-    template,
+    template: Any,
     cfg_dict: dict,
     seed: int,
     versions: dict[str, str],

@@ -102,7 +102,9 @@ class Episode:
         path.parent.mkdir(parents=True, exist_ok=True)
         verdict = "succeeds" if self.success else "does not succeed"
         title = f"Torso path, {self.starts} start {self.start}: {verdict}"
-        return plots.path_top_view(self.run.world, self.trajectory.pos, self.trajectory.active, path, title=title)
+        return plots.path_top_view(
+            self.run.world, self.trajectory.pos, self.trajectory.active, path, title=title
+        )
 
     def plots(self, out: str | Path | None = None) -> list[Path]:
         """Every plot of the episode in directory ``out``: path, joint2 (paper Fig. 3), cpg,
@@ -117,9 +119,16 @@ class Episode:
             plots.joint2_angles(t.qpos_joints, t.active, out / "joint2.png", dt),
             plots.cpg_phases(t.cpg_y, t.active, out / "cpg.png", dt),
             plots.gait_diagram(
-                t.contact_floor, t.contact_step, t.active, out / "gait.png", dt, int(self.summary.steps_to_cross)
+                t.contact_floor,
+                t.contact_step,
+                t.active,
+                out / "gait.png",
+                dt,
+                int(self.summary.steps_to_cross),
             ),
-            plots.torso_motion(t.pos, t.heading, t.active, out / "torso.png", dt, w.cfg.step_x, w.step_height),
+            plots.torso_motion(
+                t.pos, t.heading, t.active, out / "torso.png", dt, w.cfg.step_x, w.step_height
+            ),
         ]
 
     def video(self, path: str | Path | None = None, cfg: Any = None) -> Path:
@@ -150,17 +159,13 @@ class Episode:
 
 def starts_of(run: Run, which: str = "heldout") -> Start:
     """The seed's starts: its held-out ones (``success.heldout_starts``), or the
-    ``rollout.n_starts`` of the generation that scored the champion."""
-    from quadstep.core import evolve, rollout
+    ``rollout.n_starts`` of the generation that scored the champion ("training")."""
+    from quadstep.core import evolve
 
-    keys = evolve.run_keys(run.seed)
-    if which == "heldout":
-        return rollout.sample_starts(run.world, run.cfg, keys.heldout, run.cfg.success.heldout_starts)
-    if which == "training":
-        gen = run.best.generation if run.best is not None else 0
-        _, k, _ = evolve.generation_keys(keys, max(gen, 0))
-        return rollout.sample_starts(run.world, run.cfg, k, run.cfg.rollout.n_starts)
-    raise RunError(f"starts={which!r}: choose one of {', '.join(START_SETS)}")
+    if which not in ("heldout", "training"):
+        raise RunError(f"starts={which!r}: choose one of {', '.join(START_SETS)}")
+    gen = max(run.best.generation if run.best is not None else 0, 0)
+    return evolve.run_starts(run.world, run.cfg, run.seed, which, gen)
 
 
 def run_episode(

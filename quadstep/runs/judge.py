@@ -41,7 +41,7 @@ def choose_champion(
     """
     import numpy as np
 
-    from quadstep.core import evolve, rollout
+    from quadstep.core import evolve
 
     genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
     n_last = len(genomes)
@@ -54,8 +54,7 @@ def choose_champion(
     if cfg.ga.champion_starts < 1 or len(genomes) == 1:
         best = rundir.Best(genomes[0], float(fits[0]), int(gens[0]), float("nan"))
         return {**_figures(best), "best": best, "chosen_from": "best so far (no validation)"}
-    keys = evolve.run_keys(seed)
-    starts = rollout.sample_starts(an.world, cfg, keys.validation, cfg.ga.champion_starts)
+    starts = evolve.run_starts(an.world, cfg, seed, "validation")
     evs = [an.evaluate(g, starts) for g in genomes]
     val = np.array([float(np.mean(ev.summary.fitness)) for ev in evs])
     ok = np.array([float(np.mean(ev.success)) for ev in evs])
@@ -107,13 +106,13 @@ def final_evaluation(
     import jax.numpy as jnp
     import numpy as np
 
-    from quadstep.core import rollout
+    from quadstep.core import evolve, rollout
     from quadstep.viz import plots as plots_mod
 
     world, cfg = an.world, an.cfg
-    own = an.evaluate(best.genome, an.training_starts(seed, best.generation))
+    own = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "training", best.generation))
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own.summary.fitness)[None])[0])
-    held = an.evaluate(best.genome, an.heldout_starts(seed))
+    held = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "heldout"))
     ok = held.success
     # the order the feet first stood on the step's top (contact with its face is not climbing)
     orders = ["-".join(order) for order in held.climb_orders()]

@@ -63,8 +63,6 @@ def bar_line(row: dict, total: int, steps_per_s: float, left_s: float, width: in
     return f"{head}|{'█' * fill}{'·' * (room - fill)}|{tail}"
 
 
-
-
 def _tb_writer_class():
     """tensorboardX's SummaryWriter, or TensorBoardMissing saying how to install it."""
     try:

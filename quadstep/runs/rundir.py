@@ -319,7 +319,12 @@ def read_best(out: Path, n_genes: int) -> Best | None:
     genome = read_genome(out / BEST, n_genes)
     with np.load(out / BEST, allow_pickle=False) as z:
         get = lambda k, d: z[k].item() if k in z else d  # noqa: E731
-        return Best(genome, float(get("fitness", np.nan)), int(get("generation", -1)), float(get("validation_fitness", np.nan)))
+        return Best(
+            genome,
+            float(get("fitness", np.nan)),
+            int(get("generation", -1)),
+            float(get("validation_fitness", np.nan)),
+        )
 
 
 History = list[tuple[int, np.ndarray, float]]

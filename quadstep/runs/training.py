@@ -203,7 +203,9 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
         log(f"{'extending' if total > was else 'shortening'} {s.out} from {was} to {total} generations")
         meta.setdefault("extended", []).append({"from": was, "to": total, "time": _now()})
         rundir.write_config(s.out, s.cfg_dict)
-    meta.setdefault("resumes", []).append({"generation": ck.generation if ck else 0, "argv": argv, "time": _now()})
+    meta.setdefault("resumes", []).append(
+        {"generation": ck.generation if ck else 0, "argv": argv, "time": _now()}
+    )
     meta.pop("finished", None)
     return _Start(meta, ck, resumed=True, fresh=fresh)
 

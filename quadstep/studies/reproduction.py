@@ -161,11 +161,11 @@ def judge(run: Run, native: bool = True) -> Judgement:
     ``native``, in native MuJoCo); find its first successful generation and its climbing order."""
     import numpy as np
 
-    from quadstep.core import success
+    from quadstep.core import evolve, success
     from quadstep.viz import plots
 
     an = run.analyser()
-    starts = an.heldout_starts(run.seed)
+    starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
     held = an.evaluate(run.best_genome, starts)
     ok = held.success
     row = {

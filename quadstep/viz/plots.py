@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -17,6 +18,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from quadstep import constants as C  # noqa: E402
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from quadstep.core.world import World
 
 COLORS = {"FL": "tab:blue", "FR": "tab:orange", "HL": "tab:green", "HR": "tab:red"}
 
@@ -51,7 +57,7 @@ def fitness_curve(metrics: Sequence[dict], path: str | Path, aggregate: str) -> 
     return _save(fig, path)
 
 
-def draw_world(ax, world) -> None:
+def draw_world(ax: Axes, world: World) -> None:
     """Step (platform, hatched) and goal (grey disc) on a top-view axis."""
     cfg = world.cfg
     ax.add_patch(
@@ -70,7 +76,7 @@ def draw_world(ax, world) -> None:
 
 
 def path_top_view(
-    world, pos: np.ndarray, active: np.ndarray | None, path: str | Path, title: str = ""
+    world: World, pos: np.ndarray, active: np.ndarray | None, path: str | Path, title: str = ""
 ) -> Path:
     """Top view of torso paths.
 

@@ -26,11 +26,15 @@ import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
 from quadstep.errors import VideoError
+
+if TYPE_CHECKING:
+    from quadstep.core.world import World
 
 
 @dataclass(frozen=True)
@@ -112,7 +116,7 @@ def episode_frames(active: np.ndarray | None, n_steps: int, timestep: float, tai
     return min(n_steps, last + round(tail_seconds / timestep))
 
 
-def follow_targets(world, qpos: np.ndarray, cfg: VideoConfig, timestep: float) -> np.ndarray:
+def follow_targets(world: World, qpos: np.ndarray, cfg: VideoConfig, timestep: float) -> np.ndarray:
     """Where the follow camera looks at each step, (T, 3) (m).
 
     A point ``lead`` of the way from the torso to the goal (horizontally), at
@@ -194,7 +198,7 @@ def _caption(img: np.ndarray, text: str, font) -> np.ndarray:
     return np.asarray(im)
 
 
-def captions_for(world, qpos: np.ndarray, timestep: float, summary=None) -> list[str]:
+def captions_for(world: World, qpos: np.ndarray, timestep: float, summary: Any = None) -> list[str]:
     """One caption per step: time, torso-goal distance, and the outcome once known.
 
     ``summary``: a per-episode ``rollout.Summary`` (numpy scalars), or None.
@@ -219,7 +223,7 @@ def captions_for(world, qpos: np.ndarray, timestep: float, summary=None) -> list
 
 
 def render(
-    world,
+    world: World,
     qpos: np.ndarray,
     *,
     cfg: VideoConfig | None = None,
@@ -337,14 +341,14 @@ def _ffmpeg_quietly():
 
 
 def episode_video(
-    world,
+    world: World,
     qpos: np.ndarray,
     path: str | Path,
     *,
     cfg: VideoConfig | None = None,
     timestep: float | None = None,
     active: np.ndarray | None = None,
-    summary=None,
+    summary: Any = None,
 ) -> Path:
     """Film one episode and write it to ``path`` (.mp4 or .gif).
 
