@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import config, evolve, rollout
+from quadstep.core import evolve, rollout
 
 
 def _run(ev, mx, rep, n_blocks):
@@ -38,8 +38,12 @@ def test_metrics_are_finite_and_generations_count_up(two_runs):
     assert int(s.generation) == 4
     for f in ("best", "mean", "std", "best_ever"):
         assert np.isfinite(getattr(m, f)).all()
-    assert np.all(np.diff(m.best_ever) >= 0), "the best genome must never be lost"
-    assert np.all(m.best <= m.best_ever)
+    # the best-so-far is the running maximum of the generations' bests (never lost), and
+    # the state's best genome is the one the metrics logged for that generation
+    np.testing.assert_array_equal(m.best_ever, np.maximum.accumulate(m.best))
+    g = int(s.best_generation)
+    assert m.best[g] == float(s.best_fitness) and m.best[:g].max(initial=-np.inf) < m.best[g]
+    np.testing.assert_array_equal(m.best_genome[g], np.asarray(s.best_genome))
 
 
 def test_best_genome_reproduces_its_recorded_fitness(two_runs, tiny_world, tiny_cfg):
@@ -82,31 +86,77 @@ def test_unknown_strategy_suggests_the_nearest():
         evolve.make_strategy(evolve.GAConfig(strategy="elitist-ga"), 400)
 
 
-def test_a_tiny_run_raises_the_best_fitness(tiny_world, shardings):
-    """Evolution, not luck: the best of the last generations beats generation 0's best."""
-    cfg = config.replace(
-        config.default_config(),
-        {
-            "ga.population": 24,
-            "ga.generations": 8,
-            "ga.generations_per_call": 4,
-            "ga.elites": 4,
-            "ga.mutation_std": 0.1,
-            "rollout.n_starts": 2,
-            "rollout.episode_seconds": 3.0,
-            # 3 s episodes never reach the goal; with the default "min" the worst of two
-            # starts moves too little in 8 generations of 24 for a 5% margin
-            "rollout.aggregate": "mean",
-        },
-    )
-    batch, rep = shardings
-    ev = evolve.Evolver(tiny_world, cfg, seed=1, sharding=batch, replicated=rep)
-    from quadstep._mjx import mjx
+class NoSelectionGA(evolve.ElitistGA):
+    """ElitistGA told a shuffled fitness: the same elites, tournaments, crossover and
+    mutation, but which genomes pass on is chance.  The control for evolution."""
 
-    mx = jax.device_put(mjx.put_model(tiny_world.model), rep)
-    s, m = _run(ev, mx, rep, 2)
-    # a later generation found a genome that beat generation 0's best on its own starts
-    # (3 s episodes barely leave the start: the margin is small; the 10-seed reproduction
-    # in docs/results.md shows the real rise, the population mean E 72-88 -> 194-237 over 90 generations)
-    assert m.best_ever[-1] > m.best[0], m.best
-    assert int(s.best_generation) > 0, int(s.best_generation)
+    def _tell(self, key, population, fitness, state, params):
+        return state.replace(population=population, fitness=jax.random.permutation(key, fitness))
+
+
+GENERATIONS = 20
+"""Generations of the evolution test (tiny_cfg's shapes: 8 genomes, 2 starts, 1 s).
+
+1 s episodes barely leave the start (E ~ 9.1-9.8, most of it earned by where the
+creature starts), so one generation's signal is small against its noise, and 20 is
+the fewest generations at which both checks held for every seed tried.  Measured on
+a host-side replica of the generation loop (unsharded), seeds 0-7: the final best
+genome beat generation 0's best from the same fixed starts in 8 of 8 seeds at 20
+generations (7 of 8 at 16, 6 of 8 at 10); the final population's mean beat
+generation 0's and the no-selection control's in 8 of 8 seeds at 10, 16 and 20
+(margin over the control 0.14-1.14 in E at 20); the control's best-so-far, chosen by
+its scores, beat selection's best in 2 of 8 (3 of 8 at 10): a maximum of 160 noisy
+scores is luck, which is why the control is judged by its population.  This run
+(seed 0, sharded): best 9.52 -> 9.77, population mean 9.48 -> 9.89, control 9.52."""
+
+
+@pytest.fixture(scope="module")
+def with_and_without_selection(tiny_evolver, tiny_world, tiny_cfg, shardings):
+    """GENERATIONS of seed 0 by the product's Evolver, and by the same Evolver whose GA
+    ignores the fitness: ((state, metrics), (state, metrics)), and the generation-0 state."""
+    ev, mx, rep = tiny_evolver
+    batch, _ = shardings
+    ctrl = evolve.Evolver(tiny_world, tiny_cfg, seed=0, sharding=batch, replicated=rep)
+    ga = tiny_cfg.ga
+    ctrl.strategy = NoSelectionGA(ga.population, jnp.zeros(tiny_cfg.ann.n_genes), ga.elites, ga.tournament)
+    n_blocks = GENERATIONS // tiny_cfg.ga.generations_per_call
+    runs = []
+    for e in (ev, ctrl):
+        state = jax.device_put(e.init(), rep)
+        ms = []
+        for _ in range(n_blocks):
+            state, m = e.block(mx, state, jnp.int32(GENERATIONS))
+            ms.append(jax.device_get(m))
+        runs.append((state, jax.tree.map(lambda *x: np.concatenate(x), *ms)))
+    return runs[0], runs[1], ev.init()
+
+
+def test_evolution_beats_generation_0_and_a_run_without_selection(
+    with_and_without_selection, tiny_analyser, tiny_world, tiny_cfg
+):
+    """Evolution, not luck: every genome is scored again from the same 8 fixed starts
+    (from keys of their own, not the run's), mean E."""
+    (sel, m_sel), (ctrl, _), gen0 = with_and_without_selection
+    assert int(sel.generation) == int(ctrl.generation) == GENERATIONS
+    fixed = [
+        rollout.sample_starts(tiny_world, tiny_cfg, jax.random.key(k), tiny_analyser.n) for k in (101, 202)
+    ]
+
+    def score(genomes):
+        ev = tiny_analyser.evaluate
+        return np.array([np.mean([ev(np.asarray(g), s).summary.fitness for s in fixed]) for g in genomes])
+
+    # the best genome at the end beats generation 0's best, from the same starts
+    first_best, final_best = score([m_sel.best_genome[0], sel.best_genome])
+    print(f"E from the fixed starts: best {first_best:.3f} -> {final_best:.3f}", end="; ")
+    assert final_best > first_best, (final_best, first_best)
+    # the population as a whole moved: its mean beats generation 0's, and the mean of
+    # the population bred for as long without selection
+    pop0 = score(np.asarray(gen0.strategy.population)).mean()
+    pop_sel = score(np.asarray(sel.strategy.population)).mean()
+    pop_ctrl = score(np.asarray(ctrl.strategy.population)).mean()
+    print(f"population mean {pop0:.3f} -> {pop_sel:.3f}, without selection {pop_ctrl:.3f}")
+    assert pop_sel > pop0, (pop_sel, pop0)
+    assert pop_sel > pop_ctrl, (pop_sel, pop_ctrl)
+    # the control did breed (the same operators), it only did not choose
+    assert not np.allclose(np.asarray(ctrl.strategy.population), np.asarray(gen0.strategy.population))

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from quadstep.core import fitness
+from quadstep.core.world import WorldConfig
 
 CFG = fitness.FitnessConfig()
 
@@ -29,8 +30,18 @@ def test_finite_and_capped_at_and_past_the_pole():
     assert float(fitness.step_reward(CFG, jnp.float32(0.1), jnp.float32(1.0))) == CFG.cap
 
 
-def test_cap_is_met_exactly_on_the_goal_radius_boundary_facing_it():
-    assert float(fitness.step_reward(CFG, jnp.float32(0.15), jnp.float32(1.0))) == pytest.approx(CFG.cap)
+def test_the_clamp_binds_only_within_0_15_m_facing_the_goal_inside_the_goal_radius():
+    """D/unit - cos A = 0.5 at D = 0.15 m facing the goal: the cap; farther out eq (9) itself."""
+    facing = jnp.float32(1.0)
+    assert float(fitness.step_reward(CFG, jnp.float32(0.15), facing)) == pytest.approx(CFG.cap)
+    assert float(fitness.step_reward(CFG, jnp.float32(0.16), facing)) == pytest.approx(1 / 0.6)
+    assert float(fitness.step_reward(CFG, jnp.float32(0.16), facing)) < CFG.cap
+    # on the goal radius (0.25 m) eq (9) pays 1 / (2.5 - 1); the cap from the arrival
+    # on is the at_goal="end" rule's (tests/test_rules.py), not the clamp's
+    radius = WorldConfig().goal_radius
+    assert radius == 0.25
+    assert float(fitness.step_reward(CFG, jnp.float32(radius), facing)) == pytest.approx(1 / 1.5)
+    assert float(fitness.step_reward(CFG, jnp.float32(radius), jnp.float32(-1.0))) == pytest.approx(1 / 3.5)
 
 
 def test_heading_cos():

@@ -6,16 +6,20 @@ D_i: horizontal distance torso -> goal; A_i: angle between the torso's heading
 and the direction to the goal.  Eq (9) has a pole where D - cos A = 0 (D <= 1
 unit, facing the goal) and is negative past it; the clamp at ``min_denominator``
 removes both, so 0 < r_i <= 1 / min_denominator and E is always finite.  With D
-in units of 0.1 m and the clamp at 0.5, the cap is met exactly on the goal
-radius (0.15 m, facing the goal), so the clamp changes nothing farther out.
+in units of 0.1 m and the clamp at 0.5, the cap is met exactly 0.15 m from the
+goal facing it (D/unit - cos A = 1.5 - 1), inside the goal radius (0.25 m,
+``world.goal_radius``), so the clamp changes nothing farther out; on the radius
+eq (9) pays at most 1 / (2.5 - 1) = 2/3.
 
 Two episode rules that the paper leaves open, as named terms:
   * ``fallen``: once the torso tilts past ``tilt_limit_deg`` the creature has
     flipped; every later step earns 0 (so a fall costs what is left of the episode).
   * ``at_goal``: "end" (default) ends the episode when the torso is within the
     goal radius; every remaining step earns the cap, so reaching the goal sooner
-    is worth more and nothing after it can spoil it.  "continue" keeps eq (9)
-    running, so the creature must stay at the goal.
+    is worth more, and nothing after it (walking on, tipping over, the physics
+    blowing up) can spoil or improve it: ``rollout.EpisodeRules`` freezes the
+    episode's outcome at the arrival.  "continue" keeps eq (9) and the fall and
+    unstable rules running, so the creature must stay at the goal (and upright).
 """
 
 from __future__ import annotations

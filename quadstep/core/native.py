@@ -85,7 +85,7 @@ class Native:
         pairs = np.concatenate([m.pair_geom1, m.pair_geom2])
         self._cgeoms = np.union1d(pairs, np.nonzero((m.geom_contype | m.geom_conaffinity) != 0)[0])
         self._step = jax.jit(jax.vmap(self._make_one(mx), in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
-        self._mark = jax.jit(jax.vmap(rollout.EpisodeRules.mark_unstable))
+        self._mark = jax.jit(jax.vmap(self.rules.mark_unstable))
         self._summary = jax.jit(jax.vmap(self.rules.summary))
 
     def _make_one(self, mx):

@@ -96,14 +96,21 @@ def sample_starts(world: World, cfg: Config, key: jax.Array, n: int) -> Start:
 class Summary(NamedTuple):
     """Per-episode results (scalars per rollout; (4,) for the per-leg fields).
 
-    fitness: E of eq (9).  final_distance: torso-goal distance when the episode
-    ended (goal reached, fall, or time out) (m).  min_distance (m).  reached:
+    An episode ends at a fall, at unstable physics, at the time limit, or (with
+    ``fitness.at_goal="end"``, the default) when the torso reaches the goal; every
+    field describes the episode up to its end, so with "end" nothing after the
+    arrival (tipping over, physics blowing up) changes any of them.
+
+    fitness: E of eq (9) (with "end": the cap for every step from the arrival
+    on).  final_distance: torso-goal distance when the episode ended (m).
+    min_distance: the smallest torso-goal distance up to the end (m).  reached:
     the torso came within the goal radius.  fallen: tilted past the limit
-    before reaching the goal.  unstable: the physics went non-finite or past
-    sane bounds (``sane``); the episode stopped there and scores 0, the worst E.
-    crossed: every foot has been beyond the step's face.  steps_to_goal,
-    steps_to_cross: step index (-1: never).  foot_on_step: step index when each
-    foot first touched the top of the step (-1: never), (4,).
+    before reaching the goal ("continue": at any time).  unstable: the physics
+    went non-finite or past sane bounds (``sane``) before the episode ended; the
+    episode stopped there and scores 0, the worst E.  crossed: every foot has
+    been beyond the step's face before the end.  steps_to_goal, steps_to_cross:
+    step index (-1: never).  foot_on_step: step index when each foot first
+    touched the top of the step (-1: never), (4,).
     """
 
     fitness: jax.Array
@@ -152,6 +159,12 @@ class Episode(NamedTuple):
     The episode rules (eq 9's reward, fall / goal / unstable termination, the
     feet's crossing and first touch of the step's top) live in ``EpisodeRules``,
     which the MJX scan and the native MuJoCo loop (``quadstep.native``) both call.
+
+    fitness: E so far.  alive: not fallen and not unstable (frozen from the
+    arrival on with at_goal="end").  reached, unstable: as in ``Summary``.
+    last_distance, min_distance (m): up to the last step the episode ran.
+    crossed (4,): each foot has been beyond the step's face.  steps_to_goal,
+    foot_on_step (4,): step indices, -1 for never.
     """
 
     fitness: jax.Array
@@ -204,6 +217,14 @@ class EpisodeRules:
         contacts -> update -> (controller, physics step) -> mark_unstable
 
     and ``summary`` at the end.
+
+    An episode runs until the torso tilts past ``fitness.tilt_limit_deg`` (fallen),
+    the physics blows up (unstable) or the time is up; with ``fitness.at_goal="end"``
+    also until the torso is within the goal radius.  From that arrival on the
+    outcome is frozen: every remaining step earns the cap, and a later fall or
+    blow-up is not recorded (the physics may go on being stepped, the rules no
+    longer look at it).  With "continue", eq (9) and the fall and blow-up rules
+    run to the end of the episode, the goal's arrival only noted (``reached``).
     """
 
     def __init__(self, world: World, cfg: Config):
@@ -275,15 +296,19 @@ class EpisodeRules:
         cos_a = fitness.heading_cos(obs.heading[:2], to_goal)
 
         # Is the episode still running at this state?  (ep.unstable: the physics
-        # blew up at an earlier step and has been frozen since.)
+        # blew up at an earlier step and has been frozen since.)  With at_goal="end"
+        # an episode that reached the goal is over: its outcome is frozen, so what the
+        # physics does after the arrival (tipping over, blowing up) changes nothing.
+        ended = self._ended(ep)
         upright = obs.up_z >= fcfg.min_up_z
-        running = ep.alive & ~(ep.reached & self.end_at_goal)
-        alive = ep.alive & ~ep.unstable & upright
+        running = ep.alive & ~ended
+        alive = jnp.where(ended, ep.alive, ep.alive & ~ep.unstable & upright)
         active = running & alive
         reached_now = active & (dist < self.radius) & ~ep.reached
         reached = ep.reached | reached_now
         r = jnp.where(active, fitness.step_reward(fcfg, dist, cos_a), 0.0)
         if self.end_at_goal:
+            # alive is True from the arrival on: every remaining step earns the cap
             r = jnp.where(reached & alive, fcfg.cap, r)
 
         # Feet: beyond the step face; first touch of the step's top.
@@ -302,10 +327,18 @@ class EpisodeRules:
         )
         return new, r, active
 
-    @staticmethod
-    def mark_unstable(ep: Episode, blew_up: jax.Array) -> Episode:
-        """The physics step just taken was discarded as unstable (``sane``)."""
-        return ep._replace(unstable=ep.unstable | blew_up)
+    def _ended(self, ep: Episode) -> jax.Array:
+        """The episode has ended at the goal (at_goal="end"), bool ()."""
+        return ep.reached & self.end_at_goal
+
+    def mark_unstable(self, ep: Episode, blew_up: jax.Array) -> Episode:
+        """The physics step just taken was discarded as unstable (``sane``).
+
+        With at_goal="end" a blow-up after the goal was reached (including the step
+        taken from the arrival's state) is not recorded: the episode had ended, its
+        fitness and success are those of the arrival.
+        """
+        return ep._replace(unstable=ep.unstable | (blew_up & ~self._ended(ep)))
 
     def summary(self, ep: Episode) -> Summary:
         crossed_all = ep.crossed.all()
@@ -314,7 +347,7 @@ class EpisodeRules:
             final_distance=ep.last_distance,
             min_distance=ep.min_distance,
             reached=ep.reached,
-            fallen=~ep.alive & ~ep.unstable & ~(ep.reached & self.end_at_goal),
+            fallen=~ep.alive & ~ep.unstable & ~self._ended(ep),
             unstable=ep.unstable,
             crossed=crossed_all,
             steps_to_goal=ep.steps_to_goal,
