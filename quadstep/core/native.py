@@ -35,7 +35,7 @@ import mujoco.batch
 import numpy as np
 
 from quadstep._mjx import mjx
-from quadstep.core import ann, controller, cpg, rollout
+from quadstep.core import ann, controller, rollout
 
 if TYPE_CHECKING:
     from quadstep.core.analysis import Evaluation
@@ -108,26 +108,14 @@ class Native:
             new_cpg, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs)
             if not record:
                 return new_cpg, ep, ctrl, None
-            feed, b = ann.cpg_params(out)
-            rec = dict(
-                pos=obs.pos,
-                heading=obs.heading,
-                up_z=obs.up_z,
-                ctrl=ctrl,
-                cpg_y=cpg.output(cpg_state),
-                feed=feed,
-                b=b,
-                reward=r,
-                active=active,
-                foot_pos=foot_xyz,
-                contact_floor=on_floor,
-                contact_step=on_step,
-            )
+            rec = rollout.step_record(obs, ctrl, cpg_state, out, r, active, foot_xyz, on_floor, on_step)
             return new_cpg, ep, ctrl, rec
 
         return one
 
-    def run(self, genomes, starts: rollout.Start) -> tuple[rollout.Summary, rollout.Trajectory | None]:
+    def run(
+        self, genomes: np.ndarray, starts: rollout.Start
+    ) -> tuple[rollout.Summary, rollout.Trajectory | None]:
         """Run one episode per simulation.
 
         Args:
@@ -216,7 +204,7 @@ class Native:
 def evaluate(
     world: World,
     cfg: Config,
-    genome_or_genomes,
+    genome_or_genomes: np.ndarray,
     starts: rollout.Start,
     *,
     record: bool = False,
@@ -249,11 +237,8 @@ def evaluate(
         )
     g = g[None] if single else g
     p, k = g.shape[0], int(np.shape(starts.qpos)[0])
-    flat_g = np.repeat(g, k, axis=0)
-    flat_s = jax.tree.map(lambda x: np.tile(np.asarray(x), (p,) + (1,) * (np.ndim(x) - 1)), starts)
+    flat_g, flat_s = rollout.pair_up(g, starts, xp=np)
     summary, traj = Native(world, cfg, p * k, nthread=nthread, record=record).run(flat_g, flat_s)
-    shape = (k,) if single else (p, k)
-    unflat = lambda x: x.reshape(shape + x.shape[1:])  # noqa: E731
-    summary = jax.tree.map(unflat, summary)
-    traj = None if traj is None else jax.tree.map(unflat, traj)
-    return Evaluation(summary, traj)
+    if single:  # (K, ...): one genome's episodes
+        return Evaluation(summary, traj)
+    return Evaluation(rollout.unpair(summary, p, k), None if traj is None else rollout.unpair(traj, p, k))

@@ -13,8 +13,9 @@ the draw.  Each start perturbs the CPGs' initial states and, a little, the pose.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -153,6 +154,53 @@ class Trajectory(NamedTuple):
     qpos: jax.Array
 
 
+def step_record(
+    obs: controller.Observation,
+    ctrl: jax.Array,
+    cpg_state: cpg.CPGState,
+    ann_out: jax.Array,
+    reward: jax.Array,
+    active: jax.Array,
+    foot_xyz: jax.Array,
+    on_floor: jax.Array,
+    on_step: jax.Array,
+) -> dict[str, jax.Array]:
+    """One step's ``Trajectory`` fields but the two qpos ones (each engine holds its own state).
+
+    cpg_state: the CPGs before this step's update (their outputs drove ``ctrl``);
+    ann_out: the ANN's outputs (16,), Feed and b of eq (8).
+    """
+    feed, b = ann.cpg_params(ann_out)
+    return dict(
+        pos=obs.pos,
+        heading=obs.heading,
+        up_z=obs.up_z,
+        ctrl=ctrl,
+        cpg_y=cpg.output(cpg_state),
+        feed=feed,
+        b=b,
+        reward=reward,
+        active=active,
+        foot_pos=foot_xyz,
+        contact_floor=on_floor,
+        contact_step=on_step,
+    )
+
+
+def pair_up(genomes: Any, starts: Start, xp: Any = jnp) -> tuple[Any, Start]:
+    """Every genome from every start, as one flat batch: genomes (P, G) and K starts
+    -> (genomes (P*K, G), starts with leading axis P*K), genome-major (episode p*K + k is
+    genome p from start k).  xp: ``jax.numpy`` or ``numpy``."""
+    p, k = genomes.shape[0], starts.qpos.shape[0]
+    flat_starts = jax.tree.map(lambda x: xp.tile(xp.asarray(x), (p,) + (1,) * (xp.ndim(x) - 1)), starts)
+    return xp.repeat(genomes, k, axis=0), flat_starts
+
+
+def unpair(tree: Any, p: int, k: int) -> Any:
+    """A pytree of per-episode arrays (P*K, ...) from ``pair_up``'s batch as (P, K, ...)."""
+    return jax.tree.map(lambda x: x.reshape((p, k) + x.shape[1:]), tree)
+
+
 class Episode(NamedTuple):
     """Per-episode bookkeeping carried from step to step (scalars; (4,) per leg).
 
@@ -190,7 +238,7 @@ MAX_EXTENT = 50.0
 """Largest sane distance of the torso from the origin (m)."""
 
 
-def sane(qpos, qvel, xp=jnp):
+def sane(qpos: Any, qvel: Any, xp: Any = jnp) -> Any:
     """The state is finite and within bounds a walking creature can reach.
 
     Args:
@@ -241,7 +289,8 @@ class EpisodeRules:
         self.radius = world.cfg.goal_radius
         self.start_distance = world.start_distance
 
-    def init(self, dtype) -> Episode:
+    def init(self, dtype: Any) -> Episode:
+        """The bookkeeping of an episode before its first step (fitness in ``dtype``)."""
         zero = jnp.zeros((), dtype)
         return Episode(
             fitness=zero,
@@ -278,7 +327,12 @@ class EpisodeRules:
         return with_floor.any(axis=0), with_step.any(axis=0), (with_step & top[:, None]).any(axis=0)
 
     def update(
-        self, ep: Episode, obs: controller.Observation, foot_xyz: jax.Array, foot_step_top: jax.Array, i
+        self,
+        ep: Episode,
+        obs: controller.Observation,
+        foot_xyz: jax.Array,
+        foot_step_top: jax.Array,
+        i: jax.Array,
     ) -> tuple[Episode, jax.Array, jax.Array]:
         """Score control step i (int32) and advance the bookkeeping.
 
@@ -356,7 +410,7 @@ class EpisodeRules:
         )
 
 
-def make_rollout(world: World, cfg: Config, record: bool = False):
+def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..., Any]:
     """Build ``rollout(mx, genome, start) -> Summary`` (or ``(Summary, Trajectory)``).
 
     mx is the mjx.Model (``mjx.put_model(world.model)``), passed as an argument so
@@ -392,21 +446,9 @@ def make_rollout(world: World, cfg: Config, record: bool = False):
             new = _Carry(data=nd, cpg=cpg_state, episode=rules.mark_unstable(ep, blew_up))
             if not record:
                 return new, None
-            feed, b = ann.cpg_params(out)
             rec = Trajectory(
-                pos=obs.pos,
-                heading=obs.heading,
-                up_z=obs.up_z,
+                **step_record(obs, ctrl, c.cpg, out, r, active, foot_xyz, on_floor, on_step),
                 qpos_joints=d.qpos[7:],
-                ctrl=ctrl,
-                cpg_y=cpg.output(c.cpg),
-                feed=feed,
-                b=b,
-                reward=r,
-                active=active,
-                foot_pos=foot_xyz,
-                contact_floor=on_floor,
-                contact_step=on_step,
                 qpos=d.qpos,
             )
             return new, rec
@@ -428,7 +470,7 @@ def aggregate(cfg: Config, per_start: jax.Array) -> jax.Array:
     return jnp.percentile(per_start, float(a[1:]), axis=1)
 
 
-def make_evaluate(world: World, cfg: Config, sharding=None):
+def make_evaluate(world: World, cfg: Config, sharding: Any = None) -> Callable[..., Summary]:
     """Build ``evaluate(mx, genomes (P, G), starts (K,...)) -> Summary of (P, K)``.
 
     The P*K episodes run as one vmapped batch; with ``sharding`` (a
@@ -452,10 +494,7 @@ def make_evaluate(world: World, cfg: Config, sharding=None):
         )
 
     def evaluate(mx, genomes: jax.Array, starts: Start) -> Summary:
-        p, k = genomes.shape[0], starts.qpos.shape[0]
-        g = jnp.repeat(genomes, k, axis=0)
-        s = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
-        out = batched(mx, g, s)
-        return jax.tree.map(lambda x: x.reshape((p, k) + x.shape[1:]), out)
+        g, s = pair_up(genomes, starts)
+        return unpair(batched(mx, g, s), genomes.shape[0], starts.qpos.shape[0])
 
     return evaluate

@@ -15,6 +15,7 @@ only is luck, not a gait.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -32,7 +33,7 @@ class SuccessConfig:
     rate: float = 0.8
 
 
-def episode_success(summary) -> np.ndarray:
+def episode_success(summary: Any) -> np.ndarray:
     """Per-episode success from Summary fields (any leading shape)."""
     return (
         np.asarray(summary.reached)

@@ -205,16 +205,13 @@ def _population(world: World, cfg: Config) -> tuple[Any, Any]:
     Returns (genomes (P*K, n_genes), starts with fields (P*K, ...)), genome-major.
     """
     import jax
-    import jax.numpy as jnp
 
     from quadstep.core import ann, rollout
 
     p, k = cfg.ga.population, cfg.rollout.n_starts
     genomes = ann.sample(cfg.ann, jax.random.key(0), p)
     starts = rollout.sample_starts(world, cfg, jax.random.key(1), k)
-    flat_g = jnp.repeat(genomes, k, axis=0)
-    flat_s = jax.tree.map(lambda x: jnp.tile(x, (p,) + (1,) * (x.ndim - 1)), starts)
-    return flat_g, flat_s
+    return rollout.pair_up(genomes, starts)
 
 
 def prepare_native(world: World, cfg: Config, nthread: int) -> Timed:

@@ -107,15 +107,11 @@ def final_evaluation(
     import numpy as np
 
     from quadstep.core import evolve, rollout
-    from quadstep.viz import plots as plots_mod
 
     world, cfg = an.world, an.cfg
     own = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "training", best.generation))
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own.summary.fitness)[None])[0])
     held = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "heldout"))
-    ok = held.success
-    # the order the feet first stood on the step's top (contact with its face is not climbing)
-    orders = ["-".join(order) for order in held.climb_orders()]
     summary = {
         "best_fitness": best.fitness,
         "best_generation": best.generation,
@@ -126,46 +122,52 @@ def final_evaluation(
             "note": "the best genome re-run alone from its generation's starts; a gap is float32 "
             "batch-layout noise amplified by the gait's sensitivity",
         },
-        "heldout": {
-            "starts": int(len(ok)),
-            "successes": int(ok.sum()),
-            "success_rate": float(ok.mean()),
-            "succeeded": bool(ok.mean() >= cfg.success.rate),
-            "median_final_distance": float(np.median(held.summary.final_distance)),
-            "mean_fitness": float(held.summary.fitness.mean()),
-            "fallen": int(held.summary.fallen.sum()),
-            "unstable": int(held.summary.unstable.sum()),
-            "median_steps_to_goal": (
-                float(np.median(held.summary.steps_to_goal[held.summary.reached]))
-                if held.summary.reached.any()
-                else None
-            ),
-            "climb_orders": orders,
-            "front_hind_j2_ratio": plots_mod.amplitude_ratio(
-                held.trajectory.qpos_joints[0], held.trajectory.active[0]
-            ),
-        },
+        "heldout": heldout_figures(held, cfg.success.rate),
     }
-    pick = int(np.argmax(ok)) if ok.any() else 0
+    pick = int(np.argmax(held.success)) if held.success.any() else 0
     if metrics:
-        plots_mod.fitness_curve(metrics, out / "fitness.png", cfg.rollout.aggregate)
-        plots_mod.fitness_spread(metrics, out / "fitness_spread.png", cfg.rollout.aggregate)
-        plots_mod.path_top_view(
-            world,
-            held.trajectory.pos,
-            held.trajectory.active,
-            out / "path.png",
-            title=f"Best individual from {len(ok)} held-out starts: {int(ok.sum())} succeed",
-        )
-        plots_mod.joint2_angles(
-            held.trajectory.qpos_joints[pick],
-            held.trajectory.active[pick],
-            out / "joint2.png",
-            world.cfg.timestep,
-        )
+        _plots(an, held, pick, metrics, out)
     if video:
         summary["video"] = best_video(an, held, pick, out / rundir.VIDEO)
     return summary
+
+
+def heldout_figures(held: Evaluation, rate: float) -> dict[str, Any]:
+    """summary.json's "heldout": success from the held-out starts (``rate``: the fraction
+    that must succeed), distances (m), falls, steps to the goal, the climbing orders (the
+    order the feet first stood on the step's top) and the front/hind joint-2 ratio."""
+    import numpy as np
+
+    from quadstep.viz import plots
+
+    s, ok = held.summary, held.success
+    return {
+        "starts": int(len(ok)),
+        "successes": int(ok.sum()),
+        "success_rate": float(ok.mean()),
+        "succeeded": bool(ok.mean() >= rate),
+        "median_final_distance": float(np.median(s.final_distance)),
+        "mean_fitness": float(s.fitness.mean()),
+        "fallen": int(s.fallen.sum()),
+        "unstable": int(s.unstable.sum()),
+        "median_steps_to_goal": float(np.median(s.steps_to_goal[s.reached])) if s.reached.any() else None,
+        "climb_orders": ["-".join(order) for order in held.climb_orders()],
+        "front_hind_j2_ratio": plots.amplitude_ratio(
+            held.trajectory.qpos_joints[0], held.trajectory.active[0]
+        ),
+    }
+
+
+def _plots(an: Analyser, held: Evaluation, pick: int, metrics: Sequence[dict], out: Path) -> None:
+    """fitness.png, fitness_spread.png, path.png (every held-out start), joint2.png (start ``pick``)."""
+    from quadstep.viz import plots
+
+    world, cfg, ok, t = an.world, an.cfg, held.success, held.trajectory
+    plots.fitness_curve(metrics, out / "fitness.png", cfg.rollout.aggregate)
+    plots.fitness_spread(metrics, out / "fitness_spread.png", cfg.rollout.aggregate)
+    title = f"Best individual from {len(ok)} held-out starts: {int(ok.sum())} succeed"
+    plots.path_top_view(world, t.pos, t.active, out / "path.png", title=title)
+    plots.joint2_angles(t.qpos_joints[pick], t.active[pick], out / "joint2.png", world.cfg.timestep)
 
 
 def best_video(an: Analyser, evaluation: Evaluation, i: int, path: Path) -> dict[str, Any]:
