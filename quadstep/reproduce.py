@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from quadstep import _cli, devices
-from quadstep.errors import QuadstepError
+from quadstep.errors import Interrupted, QuadstepError
 
 FLAGS = {"seeds": "--seeds", "out": "--out", "force": "--force"}
 """reproduce()'s arguments as this command's flags (for its error messages)."""
@@ -22,7 +22,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="0-9", help="seeds: a range 0-9 or a list 1,4,7")
     p.add_argument("--out", default="runs/reproduce", help="directory for the seeds' runs and the results")
     _cli.add_config_options(p, config_help="JSON config to train with (default: the default config)")
-    p.add_argument("--force", action="store_true", help="retrain seeds whose run already finished")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="retrain every seed, replacing the run its directory holds (finished or not, of any config or seed)",
+    )
     p.add_argument("--no-native", action="store_true", help="skip the native-MuJoCo judgement")
     p.add_argument("--devices", type=int, default=0, help="devices to shard over (0: all)")
     _cli.add_cache_option(p)
@@ -43,6 +47,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg, seeds, args.out, force=args.force, native=not args.no_native,
             n_devices=args.devices or None, table_only=args.table_only,
         )  # fmt: skip
+    except Interrupted as e:
+        print(
+            f"interrupted at generation {e.generation}/{e.total} of {e.out}, checkpoint written; "
+            "run the same command again to resume it",
+            file=sys.stderr,
+        )
+        return e.exit_code
     except QuadstepError as e:
         return _cli.error(e, FLAGS)
     out = Path(args.out)

@@ -31,9 +31,11 @@ def _positive(x):
 
 
 def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
+    """The main rows, the physics-only profile rows and one scaling row (of the main shapes, so
+    its compiled code comes from the cache); the slow test below scales over populations."""
     out = tmp_path / "bench.json"
     r = _run(
-        [*TINY, "--scaling-populations", "", "--scaling-seconds", "", "--no-profile", "--json", str(out)],
+        [*TINY, "--scaling-populations", "", "--scaling-seconds", "0.05", "--json", str(out)],
         tmp_path,
     )
     assert r.returncode == 0, r.stderr[-2000:]
@@ -53,6 +55,12 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     assert _positive(res["mjx_over_native"])
     assert _positive(mj["warm_start"]["compile_s"]), mj["warm_start"]
     assert res["machine"]["cores"] >= 1 and res["config"]["ga"]["population"] == 4
+    profile = {row["engine"]: row for row in res["main"] if "physics only" in row["engine"]}
+    assert {"mjx physics only", "native physics only"} <= profile.keys(), list(profile)
+    assert all(_positive(row["env_steps_per_s"]) for row in profile.values())
+    scaled = [row for row in res["scaling"] if row.get("episode_s") == 0.05]
+    assert [row["engine"] for row in scaled] == ["mjx", "native"], res["scaling"]
+    assert all(_positive(row["env_steps_per_s"]) for row in scaled)
 
 
 @pytest.mark.slow

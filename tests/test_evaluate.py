@@ -8,6 +8,7 @@ from conftest import run_cli
 
 import quadstep as qs
 import quadstep.evaluate as evaluate  # the command line under test
+from quadstep.core import rollout
 from quadstep.runs.episode import run_episode
 from quadstep.viz import video
 
@@ -57,8 +58,8 @@ def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
     assert fig["fitness"] == pytest.approx(float(ep.summary.fitness), rel=1e-3)
     t = ep.trajectory
     assert t.qpos.shape == (100, 19) and t.cpg_y.shape == (100, 8, 2)
-    # the video's torso is the trajectory's torso
-    np.testing.assert_allclose(t.qpos[1:, :3], t.pos[1:], atol=0.02)
+    # the video's torso is the trajectory's torso: the sensors report the state one step behind
+    np.testing.assert_allclose(t.qpos[:-1, :3], t.pos[1:], atol=1e-6)
 
 
 def test_training_starts_give_back_the_training_fitness(tiny_run, tiny_analyser):
@@ -67,7 +68,9 @@ def test_training_starts_give_back_the_training_fitness(tiny_run, tiny_analyser)
         float(run_episode(run, k, starts="training", analyser=tiny_analyser).summary.fitness)
         for k in range(run.cfg.rollout.n_starts)
     ]
-    assert np.mean(per_start) == pytest.approx(run.best.fitness, rel=0.05)
+    # the champion's training fitness is its starts' aggregate (the worst, by default), re-run exactly
+    agg = float(rollout.aggregate(run.cfg, np.asarray(per_start)[None])[0])
+    assert agg == pytest.approx(run.best.fitness, rel=1e-4)
 
 
 def test_native_engine_runs_the_same_gait(evaluated, cache_dir):

@@ -180,8 +180,13 @@ def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
     print(f"\natomic writer: {sum(atomic)}/8 whole after SIGKILL; direct np.savez: {sum(direct)}/8 whole")
     assert all(atomic)
     assert not all(direct), "the control never tore: the kills missed the writes"
-    # the temporaries a kill leaves are not checkpoints, and are cleaned up
-    assert all(checkpoint._NAME.match(p.name) is None for p in tmp_path.glob(".*.tmp-*"))
+    # the temporaries a kill leaves are cleaned up, and only they
+    from quadstep.runs import atomic
+
+    left = sorted(tmp_path.glob(".*.tmp-*"))
+    kept = sorted(p for p in tmp_path.iterdir() if p not in left)
+    assert sorted(atomic.remove_temporaries(tmp_path)) == left
+    assert sorted(tmp_path.iterdir()) == kept
 
 
 def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
@@ -234,6 +239,9 @@ FINAL_S = 4.0
 STARTUP_S = 20.0
 """Kills at start-up come within this many seconds of the launch (importing jax and MJX,
 reading the checkpoint, tracing and compiling the block: 15-30 s here)."""
+EARLY_S = 3.0
+"""Kills "early" come within this many seconds of the launch: importing jax and MJX, before
+the run directory is touched or just as it is made."""
 
 
 def _launch(args, cache_dir, log: Path) -> subprocess.Popen:
@@ -334,8 +342,8 @@ def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
         if sig is None:
             p.wait(timeout=600)
         else:
-            if phase == "startup":
-                _sleep(p, rng.uniform(0, STARTUP_S))
+            if phase in ("startup", "early"):
+                _sleep(p, rng.uniform(0, STARTUP_S if phase == "startup" else EARLY_S))
             elif phase == "loop":  # once this process has checkpointed, within the loop's span
                 _wait(p, lambda t=since: _new_checkpoint(out, t) >= 0)
                 _sleep(p, rng.uniform(0, LOOP_S / 2 if sig == signal.SIGINT else LOOP_S))
@@ -349,6 +357,7 @@ def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
             {
                 "signal": sig.name if sig else None,
                 "phase": phase,
+                "fresh": fresh,
                 "landed": landed,
                 "resumed_from": before,
                 "newest_after": _newest(out),
@@ -400,21 +409,37 @@ GENERATIONS = 12
 
 @pytest.fixture(scope="module")
 def interrupted(tmp_path_factory, cache_dir):
-    """SIGINT in the loop, SIGKILL in the loop, SIGKILL in the final evaluation, resumed
-    after each; and the uninterrupted run beside it: (out, trials, reference)."""
+    """SIGKILL at start-up, SIGINT in the loop, SIGKILL in the loop, SIGKILL in the final
+    evaluation, resumed (or started again) after each; and the uninterrupted run beside it:
+    (out, trials, reference)."""
     tmp = tmp_path_factory.mktemp("faults")
     ref = _Reference(tmp / "reference", cache_dir, GENERATIONS)
     try:
-        plan = [(signal.SIGINT, "loop"), (signal.SIGKILL, "loop"), (signal.SIGKILL, "final")]
+        plan = [
+            (signal.SIGKILL, "early"),
+            (signal.SIGINT, "loop"),
+            (signal.SIGKILL, "loop"),
+            (signal.SIGKILL, "final"),
+        ]
         out, trials = _interrupt_and_resume(tmp, cache_dir, GENERATIONS, plan, seed=2026)
         yield out, trials, ref
     finally:
         ref.close()
 
 
-def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupted):
+def test_a_kill_at_start_up_leaves_a_run_that_starts_or_resumes(interrupted):
+    """Killed while importing or setting up: no checkpoint, and the next launch carries on
+    (a fresh start where nothing was written, a resume where config.json was)."""
     out, trials, _ = interrupted
     t = trials[0]
+    assert t["signal"] == "SIGKILL" and t["rc"] == -signal.SIGKILL, t["log"][-2000:]
+    assert t["landed"].startswith("startup") and t["newest_after"] == -1, t["landed"]
+    assert trials[1]["resumed_from"] == -1  # the next launch had no checkpoint to start from
+
+
+def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupted):
+    out, trials, _ = interrupted
+    t = trials[1]
     assert t["signal"] == "SIGINT" and t["rc"] == 130, t["log"][-2000:]
     assert f"resume with: python -m quadstep.train --resume {out}" in t["log"]
     if "interrupted at generation" in t["log"]:  # it landed in the loop: a checkpoint at that generation
@@ -425,15 +450,15 @@ def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupte
 
 def test_killed_runs_resume_to_the_uninterrupted_result(interrupted):
     out, trials, ref = interrupted
-    assert [t["rc"] for t in trials] == [130, -signal.SIGKILL, -signal.SIGKILL, 0], [
+    assert [t["rc"] for t in trials] == [-signal.SIGKILL, 130, -signal.SIGKILL, -signal.SIGKILL, 0], [
         t["landed"] for t in trials
     ]
     # the kills landed where the plan put them: in the loop (or just after it), in the final evaluation
-    assert trials[1]["landed"].startswith("loop") or trials[1]["landed"] == "final evaluation"
-    assert trials[2]["landed"] == "final evaluation"
-    assert "every generation is done" in trials[3]["log"]  # the last resume had nothing left to evolve
+    assert trials[2]["landed"].startswith("loop") or trials[2]["landed"] == "final evaluation"
+    assert trials[3]["landed"] == "final evaluation"
+    assert "every generation is done" in trials[4]["log"]  # the last resume had nothing left to evolve
     run = json.loads((out / "run.json").read_text())
-    assert len(run["resumes"]) == 3 and run["finished"]
+    assert len(run["resumes"]) == sum(not t["fresh"] for t in trials) >= 3 and run["finished"]
     _assert_same_run(out, ref.wait(), GENERATIONS)
 
 

@@ -72,11 +72,19 @@ def test_best_genome_loads_without_pickle_and_matches_summary(tiny_run):
     z = np.load(out / "best.npz", allow_pickle=False)
     assert z["genome"].shape == (400,)
     s = json.loads((out / "summary.json").read_text())
-    assert float(z["fitness"]) == pytest.approx(s["best_fitness"])
     assert s["heldout"]["starts"] == 4
-    # re-running the best genome gives the fitness training recorded, or the gap is reported
-    assert "gap" in s["reevaluation"]
-    assert abs(s["reevaluation"]["gap"]) <= 0.05 * abs(s["best_fitness"]) + 1e-3
+    # best.npz's fitness is a training record of metrics.csv: the best of its generation when the
+    # champion is a best-so-far record, at most that best otherwise
+    rows = {int(r["generation"]): float(r["best"]) for r in csv.DictReader(open(out / "metrics.csv"))}
+    gen, fit = int(z["generation"]), float(z["fitness"])
+    assert fit <= rows[gen] + 1e-6
+    if (
+        s["champion"]["chosen_from"].startswith("best so far")
+        or "the best so far at" in s["champion"]["chosen_from"]
+    ):
+        assert fit == pytest.approx(rows[gen], rel=1e-6)
+    # re-running the champion alone from its generation's starts gives the fitness training recorded
+    assert abs(s["reevaluation"]["gap"]) <= 1e-4 * abs(fit) + 1e-5
 
 
 def test_config_json_is_the_resolved_config_and_reloads(tiny_run, tmp_path, cache_dir):

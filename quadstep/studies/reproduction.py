@@ -17,11 +17,13 @@ from the feet's first contacts with the step's top.  It writes
   OUT/fig3_joint2.png               joint-2 angles, front vs hind legs, of the best seed
   OUT/seedN/                        each seed's run directory
 
-A seed's training is skipped when OUT/seedN already holds a finished run of the same
-config (so a killed reproduction can be re-run with the same command), and extended
-when that run has fewer generations (``--resume --generations``: the same result as
-training it with the longer setting); a run of another config is refused;
-``--force`` retrains.
+A killed reproduction is continued by re-running the same command: a seed's training is
+skipped when OUT/seedN already holds a finished run of the same config and seed, extended
+when that run has fewer generations, and resumed when it holds that seed's unfinished
+run (``--resume``, and ``--generations`` for a longer setting: bit for bit the result
+of training it in one go).  A run of another config or seed, or files that are not a run,
+are refused before any seed is trained; ``--force`` retrains.  A seed's wall time adds its
+parts (``train_seed``).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from quadstep import constants as C
-from quadstep.errors import RunError
+from quadstep.errors import QuadstepError, RunError
 from quadstep.runs import atomic, rundir
 
 if TYPE_CHECKING:
@@ -83,60 +85,149 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def plan_seed(cfg: Config, run_dir: Path, force: bool) -> str:
-    """What to do with a seed's directory: "train" (nothing finished there, or ``force``),
-    "keep" (a finished run of this config), "extend" (a finished run of this config
-    with fewer generations).  RunError if it holds a run of another config."""
-    from quadstep.core import config as config_mod
+PLANS = ("train", "keep", "extend", "resume")
+"""What ``plan_seed`` may say to do with a seed's directory."""
 
-    if force or not rundir.is_finished(run_dir):
+
+def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) -> str:
+    """What to do with seed ``seed``'s directory, before any seed is trained (``PLANS``):
+
+      "train"   nothing there (or only a run.json: a run killed before it wrote its
+                config), or ``force`` (a run there is replaced; other files are left)
+      "keep"    a finished run of this config and seed
+      "extend"  a finished run of this config and seed with fewer generations
+      "resume"  an unfinished run (config.json and run.json, not finished) of this config
+                and seed: it continues from its newest checkpoint, bit for bit, and is
+                extended (or shortened) to cfg's ga.generations on the way
+
+    Raises RunError, naming what to do (``force=True`` retrains, or move it), when the
+    directory holds a run of another seed or another config, a finished run (or a
+    checkpoint) past cfg's ga.generations, files that are not a run, or an unreadable
+    config.json or run.json; and, even with ``force``, when it is not a directory.
+    """
+    from quadstep.core import config as config_mod
+    from quadstep.runs import checkpoint
+
+    d = Path(run_dir)
+    if d.exists() and not d.is_dir():
+        raise RunError(f"seed {seed}: {d} exists and is not a directory; move it, or choose another out=")
+    if force or not d.is_dir():
         return "train"
-    have = json.loads((run_dir / rundir.CONFIG).read_text())
+    retrain = f"pass force=True to retrain seed {seed} there, or move it away"
+    if not (d / rundir.CONFIG).is_file():
+        others = sorted(p.name for p in d.iterdir() if p.name != rundir.RUN and not _temporary(p.name))
+        if others:
+            shown = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+            raise RunError(
+                f"seed {seed}: {d} holds files but no run (no {rundir.CONFIG}; it has {shown}); {retrain}"
+            )
+        return "train"  # empty, or a run.json alone: killed before the run began
+    try:
+        have = config_mod.to_dict(config_mod.load(d / rundir.CONFIG))
+    except (QuadstepError, AttributeError, TypeError) as e:  # a non-object JSON: AttributeError
+        raise RunError(f"seed {seed}: {d}/{rundir.CONFIG} is unreadable ({e}); {retrain}") from None
+    if not (d / rundir.RUN).is_file():
+        raise RunError(f"seed {seed}: {d} holds a {rundir.CONFIG} but no {rundir.RUN}, so no run; {retrain}")
+    try:
+        meta = rundir.read_meta(d)
+    except RunError:
+        raise RunError(f"seed {seed}: {d}/{rundir.RUN} is unreadable (no seed in it); {retrain}") from None
+    if int(meta["seed"]) != seed:
+        raise RunError(
+            f"seed {seed}: {d} holds a run of seed {int(meta['seed'])}, not of seed {seed}; move it (to "
+            f"seed{int(meta['seed'])} beside it, if that is free), or pass force=True to retrain seed {seed} "
+            "there (the run in it is then lost)"
+        )
+    finished = bool(meta.get("finished"))
     want = config_mod.to_dict(cfg)
     diff = config_mod.diff(have, want, ignore=config_mod.EXTENSIBLE)
     if diff:
         raise RunError(
-            f"{run_dir} holds a run of another config (run != asked): {'; '.join(diff[:4])}; "
-            "pass force=True to retrain it, or another out="
+            f"seed {seed}: {d} holds {'a' if finished else 'an unfinished'} run of another config "
+            f"(run != asked): {'; '.join(diff[:4])}; {retrain}, or choose another out="
         )
     g_have, g_want = have["ga"]["generations"], want["ga"]["generations"]
+    if not finished:
+        ckpts = checkpoint.listing(d)
+        if ckpts and ckpts[0][0] > g_want:
+            raise RunError(
+                f"seed {seed}: {d} holds an unfinished run already at generation {ckpts[0][0]}, past the "
+                f"{g_want} asked; {retrain}, or choose another out="
+            )
+        return "resume"
     if g_have > g_want:
         raise RunError(
-            f"{run_dir} ran {g_have} generations, more than the {g_want} asked; pass force=True to "
-            "retrain it, or another out="
+            f"seed {seed}: {d} ran {g_have} generations, more than the {g_want} asked; {retrain}, "
+            "or choose another out="
         )
     return "extend" if g_have < g_want else "keep"
 
 
-def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, plan: str) -> float | None:
-    """Train (or extend) one seed; the wall seconds its run has taken in all (None when kept).
+def _temporary(name: str) -> bool:
+    """A temporary file an atomic write left behind (``atomic``: ``.NAME.tmp-PID``)."""
+    return name.startswith(".") and ".tmp-" in name
 
-    An extended run continues from its last checkpoint (``--resume --generations``): bit
-    for bit the run that was started with the longer setting, and its wall time is the
-    sum of both parts."""
+
+def recorded_wall(run_dir: str | Path, meta: dict[str, Any] | None = None) -> float:
+    """The wall seconds the training parts of the run in run_dir recorded: wall.json's
+    (which the reproduction writes), else run.json's compile_s + run_s (a run that
+    ``python -m quadstep.train`` made, or one never finished: 0 for what it lacks).
+    meta: run.json, if already read."""
+    d = Path(run_dir)
+    try:
+        return float(json.loads((d / WALL).read_text())["wall_s"])
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+        pass
+    meta = rundir.read_meta(d) if meta is None else meta
+    return float(meta.get("compile_s", 0) or 0) + float(meta.get("run_s", 0) or 0)
+
+
+def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, plan: str) -> float | None:
+    """Train, extend or resume one seed as ``plan_seed`` planned; the wall seconds its run
+    has taken in all, also written to wall.json (None when kept).
+
+    An extended or resumed run continues from its newest checkpoint (``resume=True``): bit
+    for bit the run that was started with this config.  Its wall time adds this part's
+    seconds to those recorded before (``recorded_wall``): wall.json's, or run.json's
+    compile_s + run_s for a seed dir without one.  A part that was stopped by SIGINT or
+    SIGTERM (``Interrupted``) records its seconds in wall.json as it stops; a part that
+    was killed outright (SIGKILL, a crash) recorded nothing, so its seconds are lost and
+    the wall time of a seed resumed after that is a lower bound (run.json's compile_s is
+    the last finished part's)."""
+    from quadstep.errors import Interrupted
     from quadstep.runs import progress, training
 
+    if plan not in PLANS:
+        raise RunError(f"plan={plan!r}: choose one of {', '.join(PLANS)}")
     if plan == "keep":
-        print(f"seed {seed}: {run_dir} already holds this finished run; keeping it (--force retrains)")
+        print(f"seed {seed}: {run_dir} already holds this finished run; keeping it (force=True retrains)")
         return None
-    before = 0.0
-    if plan == "extend":
-        before = json.loads((run_dir / WALL).read_text())["wall_s"]
+    before = 0.0 if plan == "train" else recorded_wall(run_dir)
+    if plan == "resume":
+        print(f"seed {seed}: {run_dir} holds this seed's unfinished run; resuming it")
     t0 = time.perf_counter()
-    training.train(
-        cfg,
-        seed,
-        run_dir,
-        overwrite=plan == "train",
-        resume=plan == "extend",
-        video=False,
-        n_devices=n_devices,
-        log=progress.Reporter(mode="lines"),
-        argv=[sys.executable, *sys.argv],
-    )
-    wall = before + time.perf_counter() - t0
-    atomic.atomic_write_json(run_dir / WALL, {"wall_s": round(wall, 1)})
-    return wall
+
+    def record() -> float:
+        wall = before + time.perf_counter() - t0
+        atomic.atomic_write_json(run_dir / WALL, {"wall_s": round(wall, 1)})
+        return wall
+
+    try:
+        training.train(
+            cfg,
+            seed,
+            run_dir,
+            overwrite=plan == "train",
+            resume=plan != "train",
+            video=False,
+            n_devices=n_devices,
+            log=progress.Reporter(mode="lines"),
+            argv=[sys.executable, *sys.argv],
+        )
+    except Interrupted:
+        record()  # the part ran up to a checkpoint: a re-run resumes it and adds on
+        raise
+    return record()
 
 
 class Judgement(NamedTuple):
@@ -191,10 +282,7 @@ def judge(run: Run, native: bool = True) -> Judgement:
         t = held.trajectory
         ratios = [plots.amplitude_ratio(t.qpos_joints[i], t.active[i]) for i in np.nonzero(ok)[0]]
         row["front_hind_j2_ratio"] = float(np.median(ratios))
-    try:
-        row["wall_s"] = json.loads((run.dir / WALL).read_text())["wall_s"]
-    except FileNotFoundError:
-        row["wall_s"] = run.meta.get("compile_s", 0) + run.meta.get("run_s", 0)
+    row["wall_s"] = recorded_wall(run.dir, run.meta)
     return Judgement(row, held)
 
 
@@ -310,15 +398,27 @@ def reproduce(
     table_only: bool = False,
     log: Any = print,
 ) -> list[dict[str, Any]]:
-    """Train (or keep, or extend) every seed's run in OUT/seedN, judge each, write the table
-    and the figures in out; return the table's rows.  RunError before any training if a
-    seed's directory holds a run of another config, or no seed has a finished run."""
+    """Train (or keep, extend or resume: ``plan_seed``) every seed's run in OUT/seedN, judge
+    each, write the table and the figures in out; return the table's rows.
+
+    Every seed is planned before any is trained: RunError before any training if a seed's
+    directory holds a run of another config or seed, or something that is not a usable
+    run (``plan_seed``).  With ``table_only`` nothing is trained and a finished run of
+    another seed is refused before any is judged.  RunError if no seed has a finished run."""
     from quadstep.core import config as config_mod
     from quadstep.runs.run import load
 
     out = Path(out)
-    if not table_only:
-        plans = {seed: plan_seed(cfg, out / f"seed{seed}", force) for seed in seeds}
+    if table_only:
+        for seed in seeds:
+            d = out / f"seed{seed}"
+            if rundir.is_finished(d) and (other := int(rundir.read_meta(d)["seed"])) != seed:
+                raise RunError(
+                    f"seed {seed}: {d} holds a run of seed {other}, not of seed {seed}; move it (to "
+                    f"seed{other}, if that is free), or retrain seed {seed} there with force=True"
+                )
+    else:
+        plans = {seed: plan_seed(cfg, seed, out / f"seed{seed}", force) for seed in seeds}
         out.mkdir(parents=True, exist_ok=True)
         config_mod.save(cfg, out / rundir.CONFIG)  # the config the seeds were trained with
         for seed in seeds:
