@@ -9,14 +9,52 @@ Imports no jax (``--help`` stays fast, and the CPU device count can still be set
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Mapping
 from typing import Any
 
-from quadstep.errors import QuadstepError, cli_message
+from quadstep.errors import QuadstepError, cli_message, one_line
 
 USAGE_EXIT = 2
 """Exit code of a command given bad input (argparse's own)."""
+
+SEED_MAX = 2**32 - 1
+"""The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without jax's x64
+mode), so seed 2**32 would be seed 0 again and -1 would be 2**32 - 1, and it raises
+OverflowError beyond 64 bits."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, but a bad command line is one ``error:`` line (exit 2), as bad
+    input is everywhere else, not a usage block."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(USAGE_EXIT, f"error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+def seed(text: str) -> int:
+    """argparse type of --seed: an integer in [0, SEED_MAX]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(
+            f"{text} is out of range: a seed is an integer from 0 to {SEED_MAX} (2**32 - 1)"
+        )
+    return value
+
+
+def count(text: str) -> int:
+    """argparse type of a count that may be 0 (e.g. --devices, 0: all): an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} must be >= 0")
+    return value
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -35,9 +73,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def parser(prog: str, description: str, epilog: str | None = None) -> argparse.ArgumentParser:
     """An ArgumentParser with quadstep's help format."""
-    return argparse.ArgumentParser(
-        prog=prog, description=description, epilog=epilog, formatter_class=HelpFormatter
-    )
+    return ArgumentParser(prog=prog, description=description, epilog=epilog, formatter_class=HelpFormatter)
 
 
 def add_set_option(p: argparse.ArgumentParser, example: str = "rollout.n_starts=8") -> None:
@@ -95,6 +131,34 @@ def enable_cache(args: argparse.Namespace) -> None:
     devices.enable_compilation_cache(args.cache_dir)
 
 
+_stopped_by = [signal.SIGINT]
+
+
+def stop_on_signals() -> None:
+    """From here on SIGTERM stops the command as Ctrl-C does (KeyboardInterrupt in the main
+    thread), so that every phase (start-up, compiling, the final evaluation) ends cleanly;
+    ``stop_code()`` is then 128 + the signal (130 for SIGINT, 143 for SIGTERM)."""
+
+    def stop(signum: int, frame: object) -> None:
+        _stopped_by[0] = signum
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+
+
+def stop_code() -> int:
+    """The exit code of a command stopped by a signal: 128 + its number."""
+    return 128 + _stopped_by[0]
+
+
+def io_error(e: OSError, hint: str = "") -> int:
+    """Print ``error: <what the OS said> (<file>)[; hint]`` (a full disk, a file that cannot be
+    written) and return exit code 1."""
+    where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+    print(f"error: {e.strerror or e}{where}{'; ' + hint if hint else ''}", file=sys.stderr)
+    return 1
+
+
 def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:
     """Print ``error: <one line>`` (Python argument names as ``flags``) and return exit code 2."""
     print(f"error: {cli_message(e, flags or {})}", file=sys.stderr)
@@ -102,14 +166,21 @@ def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:
 
 
 __all__ = [
+    "SEED_MAX",
     "USAGE_EXIT",
+    "ArgumentParser",
     "HelpFormatter",
     "QuadstepError",
     "add_cache_option",
     "add_config_options",
     "add_set_option",
+    "count",
     "enable_cache",
     "error",
+    "io_error",
+    "stop_code",
+    "stop_on_signals",
     "parser",
     "resolve_config",
+    "seed",
 ]

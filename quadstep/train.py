@@ -57,7 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"generations (ga.generations; default {d.ga.generations})",
     )
-    p.add_argument("--seed", type=int, default=None, help="seed of every random draw in the run (default 0)")
+    p.add_argument(
+        "--seed",
+        type=_cli.seed,
+        default=None,
+        help="seed of every random draw in the run, 0 to 2**32 - 1 (default 0)",
+    )
     p.add_argument(
         "--strategy",
         default=None,
@@ -81,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a checkpoint every K generations (default: every block, ga.generations_per_call)",
     )
     p.add_argument(
-        "--devices", type=int, default=0, help="devices to shard over (0: all; on CPU one per core)"
+        "--devices", type=_cli.count, default=0, help="devices to shard over (0: all; on CPU one per core)"
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
@@ -154,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{sec}.{k} = {json.dumps(v)}")
         return 0
     out = None
+    _cli.stop_on_signals()
     try:
         cfg, seed, out = _plan(args)
         _cli.enable_cache(args)
@@ -180,7 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         resumable = out is not None and (out / rundir.CONFIG).is_file()
         print(f"interrupted{'; resume with: ' + _resume_hint(out) if resumable else ''}", file=sys.stderr)
-        return 130
+        return _cli.stop_code()
+    except OSError as e:  # a full disk, a directory that went away: what was written stays
+        resumable = out is not None and (out / rundir.CONFIG).is_file()
+        return _cli.io_error(e, f"once fixed, resume with: {_resume_hint(out)}" if resumable else "")
     return 0
 
 

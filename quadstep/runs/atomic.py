@@ -56,8 +56,9 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON (and a final newline) to ``path`` atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+    """Write ``obj`` as indented strict JSON (and a final newline) to ``path`` atomically;
+    ValueError for a NaN or infinity, which JSON cannot hold."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
 def remove_temporaries(*dirs: str | Path) -> list[Path]:

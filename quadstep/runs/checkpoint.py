@@ -8,6 +8,8 @@ generation it resumes at (``ckpt-000040.npz``: generations 0-39 are done):
                   generation), keyed by its pytree path (``jax.tree_util.keystr``)
   metrics.<field> the metrics rows so far, one array per column (int64/float64,
                   so the float32 values round-trip exactly)
+  history.<field> every genome that raised the best-so-far fitness so far: generation (n,),
+                  genome (n, G), fitness (n,) (best_history.npz is rebuilt from it)
   meta            a JSON string: format, package versions, the resolved config and
                   its hash, the seed, the generation, the run's train key
 
@@ -27,8 +29,8 @@ import contextlib
 import json
 import re
 import zipfile
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -154,10 +156,12 @@ def save(
     seed: int,
     versions: dict[str, str],
     keep: int = KEEP,
+    history: Sequence[tuple[int, np.ndarray, float]] = (),
 ) -> Path:
     """Write the checkpoint of ``state`` (an EvolveState) atomically; keep the newest ``keep``.
 
     metrics: the rows so far (one dict per finished generation, keys ``fields``).
+    history: the best-so-far records so far, (generation, genome (G,), fitness E).
     Returns the checkpoint's path.
     """
     from quadstep.core import config
@@ -167,6 +171,10 @@ def save(
     if len(metrics) != generation:
         raise ValueError(f"{len(metrics)} metrics rows for {generation} finished generations")
     arrays.update(_metric_arrays(metrics, fields))
+    n_genes = int(np.asarray(arrays["state.best_genome"]).shape[-1])
+    arrays["history.generation"] = np.array([h[0] for h in history], np.int32)
+    arrays["history.genome"] = np.array([h[1] for h in history], np.float32).reshape(len(history), n_genes)
+    arrays["history.fitness"] = np.array([h[2] for h in history], np.float32)
     meta = {
         "format": FORMAT,
         "generation": generation,
@@ -202,6 +210,7 @@ class Checkpoint:
     seed: int
     meta: dict
     path: Path
+    history: list | None = None
 
 
 def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -274,7 +283,20 @@ def _checked(arrays, meta, path: Path, template, cfg_dict, seed, versions) -> Ch
     if meta.get("generation") != generation:
         raise CheckpointError(f"checkpoint {path} is inconsistent: meta and state disagree on the generation")
     metrics = _metric_rows(arrays, list(meta.get("metric_fields", [])), generation, f"checkpoint {path}")
-    return Checkpoint(state, metrics, generation, seed, meta, path)
+    return Checkpoint(state, metrics, generation, seed, meta, path, history_of(arrays))
+
+
+def history_of(arrays: dict[str, np.ndarray]) -> list[tuple[int, np.ndarray, float]] | None:
+    """The best-so-far records a checkpoint holds (generation, genome (G,), fitness E), or
+    None for a checkpoint written before they were stored."""
+    if "history.generation" not in arrays:
+        return None
+    return [
+        (int(g), x, float(f))
+        for g, x, f in zip(
+            arrays["history.generation"], arrays["history.genome"], arrays["history.fitness"], strict=True
+        )
+    ]
 
 
 def latest(

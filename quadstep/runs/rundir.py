@@ -20,12 +20,16 @@ imports jax at import time.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
+import fcntl
 import io
 import json
+import math
+import os
 import platform
-import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -125,9 +129,29 @@ def existing(out: Path) -> list[str]:
     return found
 
 
-def prepare(out: str | Path, overwrite: bool) -> Path:
-    """Create the run directory out, refusing one that holds a run unless ``overwrite``
-    (then remove what a run writes: its files, checkpoints and TensorBoard logs)."""
+def _ours(path: Path) -> bool:
+    """A config.json or run.json that a quadstep run wrote (so --overwrite may replace it)."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    if path.name == RUN:
+        return isinstance(d, dict) and isinstance(d.get("seed"), int)
+    from quadstep.core import config as config_mod
+
+    sections = {f.name for f in dataclasses.fields(config_mod.Config)}
+    return (
+        isinstance(d, dict)
+        and bool(d)
+        and set(d) <= sections
+        and all(isinstance(v, dict) for v in d.values())
+    )
+
+
+def check_target(out: str | Path, overwrite: bool) -> None:
+    """Can a new run be written in ``out``?  Reads only: RunError if out is not a directory,
+    holds a run (unless ``overwrite``), holds a config.json or run.json that quadstep did not
+    write, or cannot be written to."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunError(f"out={out} exists and is not a directory")
@@ -137,21 +161,88 @@ def prepare(out: str | Path, overwrite: bool) -> Path:
             f"{out} already holds a run ({', '.join(found[:3])}...); choose another out=, "
             f"continue it with resume={out}, or pass overwrite=True to replace it"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    for f in found:
-        if (out / f).is_file():
-            (out / f).unlink()
-    if overwrite:
-        for d in DIRS:  # a new run's checkpoints and curves, not two runs' mixed
-            if (out / d).is_dir():
-                shutil.rmtree(out / d)
+    for name in (CONFIG, RUN):
+        if (out / name).exists() and not _ours(out / name):
+            raise RunError(
+                f"{out / name} is not a quadstep config or run record, and a run would replace it; "
+                "move it, or choose another out="
+            )
+    check_writable(out)
+
+
+def check_writable(out: str | Path) -> None:
+    """RunError unless ``out`` (or, if it does not exist yet, its nearest existing parent) is a
+    directory this process can create files in.  Leaves nothing behind."""
+    out = Path(out)
+    base = out
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise RunError(f"out={out}: {base} is not a directory")
+    probe = base / f".quadstep-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise RunError(f"out={out}: cannot write in {base} ({e.strerror}); choose another out=") from None
+
+
+def owned(out: Path) -> list[Path]:
+    """What a run wrote in out: its files, checkpoints, TensorBoard event files, temporaries."""
+    paths = [out / f for f in (*FILES, HISTORY) if (out / f).is_file()]
+    paths += [p for _, p in checkpoint.listing(out)]
+    tb = out / TENSORBOARD
+    paths += sorted(tb.glob("events.out.tfevents.*")) if tb.is_dir() else []
+    return list(dict.fromkeys(paths))
+
+
+def clear(out: Path) -> list[Path]:
+    """Remove what a run wrote in out (``owned``), and the checkpoints/ and tensorboard/
+    directories if that leaves them empty; a user's own files stay.  Returns what went."""
+    removed = owned(out)
+    for p in removed:
+        p.unlink()
     remove_temporaries(out)
+    for d in DIRS:
+        with contextlib.suppress(OSError):  # not empty: someone else's files are in it
+            (out / d).rmdir()
+    return removed
+
+
+def prepare(out: str | Path, overwrite: bool) -> Path:
+    """Create the run directory out for a new run (``check_target``), replacing a run already
+    there if ``overwrite`` (``clear``)."""
+    out = Path(out)
+    check_target(out, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    clear(out)
     return out
 
 
 def remove_temporaries(out: str | Path) -> list[Path]:
     """Delete the temporary files a killed writer left in the run directory and its checkpoints."""
     return atomic.remove_temporaries(out, Path(out) / checkpoint.CKPT_DIR)
+
+
+@contextlib.contextmanager
+def lock(out: str | Path) -> Iterator[Path]:
+    """Hold the run directory for this process: a second process (another train, a resume)
+    gets RunError instead of writing into a run being written.  An advisory lock (flock) on
+    the directory itself: it writes no file, and the OS releases it when the process ends,
+    however it ends."""
+    out = Path(out)
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunError(
+                f"another process is writing {out} (a training run or resume holds it); wait for it "
+                "to end, or choose another out="
+            ) from None
+        yield out
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
 
 
 # ----------------------------------------------------------------------------- config.json, run.json
@@ -163,7 +254,7 @@ def write_config(out: Path, cfg_dict: dict[str, Any]) -> None:
 
 def write_meta(out: Path, meta: dict[str, Any]) -> None:
     """run.json; one with "finished" marks a complete run, so write it last."""
-    atomic.atomic_write_json(out / RUN, meta)
+    atomic.atomic_write_json(out / RUN, strict(meta))
 
 
 def read_meta(out: Path) -> dict[str, Any]:
@@ -354,8 +445,20 @@ def read_history(out: Path, before: int | None = None) -> History:
 # ----------------------------------------------------------------------------- summary.json
 
 
+def strict(obj: Any) -> Any:
+    """obj with every non-finite float replaced by None: what JSON can hold (NaN is not JSON)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [strict(v) for v in obj]
+    return obj
+
+
 def write_summary(out: Path, summary: dict[str, Any]) -> None:
-    atomic.atomic_write_json(out / SUMMARY, summary)
+    """summary.json (strict JSON: a NaN, e.g. no validation fitness, is written as null)."""
+    atomic.atomic_write_json(out / SUMMARY, strict(summary))
 
 
 def read_summary(out: Path) -> dict[str, Any] | None:

@@ -14,6 +14,7 @@ jax is imported inside functions: on CPU, XLA's device count must be set
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -79,14 +80,34 @@ def train(
     out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints)
-        start = _start(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
-        if not start.finished:
-            state, metrics, run_s = _evolve(setup, start, reporter)
-            _finish(setup, start.meta, state, metrics, run_s, resume, plots, video, reporter)
+        with contextlib.ExitStack() as held:
+            if out.is_dir():  # held for the run's life; a new directory is locked once made
+                held.enter_context(rundir.lock(out))
+            start = _plan(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
+            if not start.finished:
+                _run(setup, start, held, resume, plots, video, reporter)
     finally:
         if own_reporter:
             reporter.close()
     return load(out)
+
+
+def _run(s: _Setup, start: _Start, held: contextlib.ExitStack, resume: bool, plots: bool, video: bool,
+         log: progress.Reporter) -> None:  # fmt: skip
+    """Compile (nothing is written before the run is known to start), then write, evolve, finish."""
+    import numpy as np
+
+    mx, state = _initial(s, start)
+    total = np.int32(s.cfg.ga.generations)
+    at = int(state.generation)
+    block = _compile(s, mx, state, total, start, log) if at < s.cfg.ga.generations else None
+    _begin(s, start, held)
+    if block is None:
+        log(f"resumed at generation {at}: every generation is done; finishing the run")
+        history, run_s = start.history, 0.0
+    else:
+        state, history, run_s = _evolve(s, start, mx, state, block, log)
+    _finish(s, start.meta, state, start.metrics, history, run_s, resume, plots, video, log)
 
 
 @dataclass
@@ -126,6 +147,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
             f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
             f"make it a multiple of {n_dev} (or pass n_devices=1)"
         )
+    _check_memory(cfg, world)
     evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated)
     every = checkpoint_every or cfg.ga.generations_per_call
     return _Setup(
@@ -136,21 +158,54 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
 
 @dataclass
 class _Start:
-    """Where the run begins: its run.json, the checkpoint it resumes from (or None)."""
+    """Where the run begins: its run.json, the checkpoint it resumes from (or None), the
+    metrics rows and best-so-far history so far, the fresh state of generation 0."""
 
     meta: dict
     ckpt: checkpoint.Checkpoint | None = None
     resumed: bool = False
     finished: bool = False
     fresh: Any = field(default=None, repr=False)
+    overwrite: bool = False
+    metrics: list = field(default_factory=list, repr=False)
+    history: list = field(default_factory=list, repr=False)
+
+
+def _check_memory(cfg, world) -> None:
+    """RunError if the compiled generation cannot fit in this machine's memory (an estimate:
+    every episode's physics state a few times over, and the population's genomes), before
+    anything is allocated or written."""
+    import jax
+
+    from quadstep._mjx import mjx
+
+    data = mjx.make_data(world.model)
+    per_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
+    episodes = cfg.ga.population * cfg.rollout.n_starts
+    need = EPISODE_COPIES * per_episode * episodes + GENOME_COPIES * 4 * cfg.ga.population * cfg.ann.n_genes
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > 0.8 * have:
+        raise RunError(
+            f"ga.population={cfg.ga.population} x rollout.n_starts={cfg.rollout.n_starts} = {episodes} "
+            f"episodes: the generation needs about {need / 2**30:.1f} GiB of memory, this machine has "
+            f"{have / 2**30:.1f} GiB; lower ga.population or rollout.n_starts"
+        )
+
+
+EPISODE_COPIES = 8
+"""Copies of an episode's ``mjx.Data`` a compiled generation holds at once (the scan's carry in
+and out, the step's temporaries, the unstable-step select): for the memory estimate."""
+GENOME_COPIES = 8
+"""Copies of the population's genomes (strategy state, asked, parents, children): likewise."""
 
 
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
-def _start(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter) -> _Start:
-    """A fresh run directory, or the checked state of the run to resume in it."""
+def _plan(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter) -> _Start:
+    """What the run starts from, read and checked without writing anything: a fresh run
+    directory, or the run to resume in it."""
     import jax
 
     from quadstep.core import rollout
@@ -158,7 +213,7 @@ def _start(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progr
     fresh = s.evolver.init()
     if resume:
         return _resume(s, fresh, argv, log)
-    rundir.prepare(s.out, overwrite)
+    rundir.check_target(s.out, overwrite)
     meta = {
         "seed": s.seed,
         "argv": argv,
@@ -167,10 +222,27 @@ def _start(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progr
         "started": _now(),
         "episode_steps": rollout.n_steps(s.cfg),
     }
-    # run.json (with the seed) before config.json: a directory with a config.json can be resumed
-    rundir.write_meta(s.out, meta)
-    rundir.write_config(s.out, s.cfg_dict)
-    return _Start(meta, fresh=fresh)
+    return _Start(meta, fresh=fresh, overwrite=overwrite)
+
+
+def _begin(s: _Setup, start: _Start, held: contextlib.ExitStack) -> None:
+    """The first writes: the run directory (made and locked if new; a replaced run's files
+    cleared), run.json, config.json, metrics.csv."""
+    if not s.out.is_dir():
+        s.out.mkdir(parents=True)
+        held.enter_context(rundir.lock(s.out))
+    if start.resumed:
+        rundir.remove_temporaries(s.out)
+        if rundir.saved_generations(s.out) != s.cfg.ga.generations:
+            rundir.write_config(s.out, s.cfg_dict)
+    else:
+        rundir.check_target(s.out, start.overwrite)  # again, now that the directory is ours
+        rundir.clear(s.out)
+        # run.json (with the seed) before config.json: a directory with a config.json can be resumed
+        rundir.write_meta(s.out, start.meta)
+        rundir.write_config(s.out, s.cfg_dict)
+    rundir.write_metrics(s.out, start.metrics)
+    rundir.write_meta(s.out, start.meta)
 
 
 def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start:
@@ -187,6 +259,12 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     if saved.seed != s.seed:
         raise RunError(f"resume={s.out}: the run has seed {saved.seed}, not {s.seed}; drop seed=")
     meta, total = saved.meta, s.cfg.ga.generations
+    made_on = len(meta.get("devices", [])) or s.n_dev
+    if made_on != s.n_dev:
+        raise RunError(
+            f"resume={s.out}: the run was made on {made_on} devices, this process shards over "
+            f"{s.n_dev}; float32 results depend on the layout, so resume it with n_devices={made_on}"
+        )
     ck = checkpoint.latest(s.out, fresh, s.cfg_dict, s.seed, s.versions, warn=log)
     if ck is not None and ck.generation > total:
         raise RunError(
@@ -194,20 +272,32 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
             "a run can be extended, not shortened below what it has done"
         )
     done = ck is not None and ck.generation >= total
-    if meta.get("finished") and done and (s.out / rundir.SUMMARY).is_file():
+    if meta.get("finished") and done and _readable(s.out / rundir.SUMMARY):
         log(f"{s.out} holds a finished run (generation {ck.generation}); nothing to resume")
         return _Start(meta, ck, resumed=True, finished=True)
-    rundir.remove_temporaries(s.out)
     was = rundir.saved_generations(s.out)
     if was != total:
         log(f"{'extending' if total > was else 'shortening'} {s.out} from {was} to {total} generations")
         meta.setdefault("extended", []).append({"from": was, "to": total, "time": _now()})
-        rundir.write_config(s.out, s.cfg_dict)
+    at = ck.generation if ck else 0
     meta.setdefault("resumes", []).append(
-        {"generation": ck.generation if ck else 0, "argv": argv, "time": _now()}
+        {"generation": at, "argv": argv, "devices": meta.get("devices"), "time": _now()}
     )
     meta.pop("finished", None)
-    return _Start(meta, ck, resumed=True, fresh=fresh)
+    if ck is not None and ck.history is not None:
+        history = ck.history  # a missing or damaged best_history.npz is rebuilt from the checkpoint
+    else:
+        history = rundir.read_history(s.out, before=at) if at else []
+    metrics = list(ck.metrics) if ck else []
+    return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history)
+
+
+def _readable(path: Path) -> bool:
+    """summary.json is there and parses: a run whose summary is damaged redoes its final stage."""
+    try:
+        return rundir.read_summary(path.parent) is not None
+    except RunError:
+        return False
 
 
 @contextlib.contextmanager
@@ -233,28 +323,26 @@ def deferred_signals(signums: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM))
             signal.signal(sig, h)
 
 
-def _evolve(s: _Setup, start: _Start, log: progress.Reporter) -> tuple[Any, list[dict], float]:
-    """Compile the block and run it until ga.generations: (final state, metrics rows, seconds)."""
+def _initial(s: _Setup, start: _Start) -> tuple[Any, Any]:
+    """(the mjx.Model, the state to start from), placed on the devices."""
     import jax
-    import numpy as np
 
     from quadstep._mjx import mjx
     from quadstep.core import evolve
 
-    cfg, out, meta, ck = s.cfg, s.out, start.meta, start.ckpt
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
-    mx = put(mjx.put_model(s.world.model))
-    state = put(evolve.strongly_typed(ck.state) if ck else start.fresh)
-    metrics: list[dict] = list(ck.metrics) if ck else []
-    rundir.write_metrics(out, metrics)
-    rundir.write_meta(out, meta)
-    total, start_gen = np.int32(cfg.ga.generations), int(state.generation)
-    if start_gen >= cfg.ga.generations:
-        log(f"resumed at generation {start_gen}: every generation is done; finishing the run")
-        return state, metrics, 0.0
-    block = _compile(s, mx, state, total, start, log)
-    history = rundir.read_history(out, before=start_gen)
-    loop = _Loop(s, metrics, history, last_ckpt=start_gen)
+    state = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
+    return put(mjx.put_model(s.world.model)), put(state)
+
+
+def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) -> tuple[Any, list, float]:
+    """Run the compiled block until ga.generations: (final state, best-so-far history, seconds)."""
+    import jax
+    import numpy as np
+
+    cfg, out = s.cfg, s.out
+    total = np.int32(cfg.ga.generations)
+    loop = _Loop(s, start.metrics, list(start.history), last_ckpt=int(state.generation))
     with deferred_signals() as caught, open(out / rundir.METRICS, "a", newline="") as fh:
         writer = rundir.metrics_appender(fh)
         t_run = time.perf_counter()
@@ -267,7 +355,7 @@ def _evolve(s: _Setup, start: _Start, log: progress.Reporter) -> tuple[Any, list
             loop.report(log)
             if caught:
                 raise Interrupted(out, int(state.generation), cfg.ga.generations, caught[0])
-    return state, metrics, time.perf_counter() - t_run
+    return state, loop.history, time.perf_counter() - t_run
 
 
 def _compile(s: _Setup, mx, state, total, start: _Start, log: progress.Reporter):
@@ -327,8 +415,9 @@ class _Loop:
         s, gen = self.s, int(state.generation)
         if force or gen >= s.cfg.ga.generations or gen - self.last_ckpt >= s.every:
             checkpoint.save(
-                s.out, state, self.metrics, rundir.METRIC_FIELDS, s.cfg_dict, s.seed, s.versions, keep=s.keep
-            )
+                s.out, state, self.metrics, rundir.METRIC_FIELDS, s.cfg_dict, s.seed, s.versions,
+                keep=s.keep, history=self.history,
+            )  # fmt: skip
             self.last_ckpt = gen
 
     def report(self, log: progress.Reporter) -> None:
@@ -339,8 +428,8 @@ class _Loop:
         log.generations(self.metrics[-self.n :], total, self.steps_per_gen / self.gen_walls[-1], left)
 
 
-def _finish(s: _Setup, meta: dict, state, metrics: list[dict], run_s: float, resume: bool, plots: bool,
-            video: bool, log: progress.Reporter) -> None:  # fmt: skip
+def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.History, run_s: float,
+            resume: bool, plots: bool, video: bool, log: progress.Reporter) -> None:  # fmt: skip
     """Choose the champion, judge it on held-out starts, write best.npz, summary.json, run.json."""
     import numpy as np
 
@@ -354,7 +443,8 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], run_s: float, res
         f"choosing the champion: the best-so-far genomes and the last generation's best "
         f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"
     )
-    champion = judge.choose_champion(an, cfg, s.seed, state, rundir.read_history(out))
+    rundir.write_history(out, history)  # again: a resumed run may have rebuilt it from its checkpoint
+    champion = judge.choose_champion(an, cfg, s.seed, state, history)
     best = champion.pop("best")
     rundir.write_best(out, best, s.seed)
     meta.update(

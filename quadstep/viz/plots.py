@@ -148,10 +148,16 @@ def amplitude_ratio(qpos_joints: np.ndarray, active: np.ndarray | None = None) -
 
 
 def _save(fig, path) -> Path:
+    """Write the figure as a PNG atomically (a full disk leaves the old file, never a part of
+    a new one) and close it."""
+    from quadstep.runs import atomic
+
     path = Path(path)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        atomic.atomic_write(path, lambda fh: fig.savefig(fh, dpi=120, format="png"))
+    finally:
+        plt.close(fig)
     return path
 
 

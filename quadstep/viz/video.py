@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
@@ -78,6 +79,10 @@ class VideoConfig:
 
     def check(self, model: mujoco.MjModel | None = None) -> None:
         """Raise ValueError for a config no video can be made with."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"video.{f.name}={value} must be a finite number")
         if self.width < 16 or self.height < 16 or self.width % 2 or self.height % 2:
             raise ValueError(
                 f"video.width={self.width} x video.height={self.height}: both must be even and >= 16 px"
@@ -222,6 +227,25 @@ def captions_for(world: World, qpos: np.ndarray, timestep: float, summary: Any =
     return out
 
 
+def _check_mujoco_gl() -> None:
+    """VideoError if MUJOCO_GL was a value MuJoCo refuses (``quadstep`` took it out of the
+    environment so that mujoco could be imported; see quadstep/__init__.py)."""
+    import quadstep
+
+    if quadstep._bad_mujoco_gl is not None:
+        bad = quadstep._bad_mujoco_gl
+        why = (
+            "asks for OSMesa, which is not installed"
+            if bad.lower().strip() == "osmesa"
+            else "is not an OpenGL backend MuJoCo knows"
+        )
+        raise VideoError(
+            f"MUJOCO_GL={bad!r} {why}, so nothing can be rendered; set MUJOCO_GL=egl (offscreen, "
+            "no display needed), osmesa (software; needs libOSMesa) or glfw (needs a display), "
+            "or leave it unset"
+        )
+
+
 def render(
     world: World,
     qpos: np.ndarray,
@@ -248,6 +272,7 @@ def render(
     if qpos.ndim != 2 or qpos.shape[1] != model.nq:
         raise ValueError(f"qpos has shape {qpos.shape}; expected (T, nq={model.nq}) for one episode")
     dataclasses.replace(cfg, width=width, height=height).check(model)
+    _check_mujoco_gl()
     try:
         renderer = mujoco.Renderer(model, height, width)
     except Exception as e:  # no OpenGL context: the usual cause is a missing MUJOCO_GL
@@ -286,8 +311,26 @@ def render(
 
 def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     """Encode frames (H, W, 3) uint8: ``.mp4`` as H.264 (yuv420p, plays everywhere), ``.gif``
-    looping, with one adaptive palette per frame.  Returns the path."""
+    looping, with one adaptive palette per frame.  Returns the path.
+
+    Atomic: the video is encoded into a temporary file beside ``path`` and renamed over it once
+    complete, so an interrupted render never leaves a truncated video that would later pass for
+    the real one.
+    """
     path = Path(path)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"{path}: write .mp4 or .gif")
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        _encode(tmp, frames, fps)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _encode(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     suffix = path.suffix.lower()
     if suffix == ".gif":
         from PIL import Image
