@@ -22,7 +22,10 @@ is a ``qs.QuadstepError``.
 
 On Linux without a display, MUJOCO_GL defaults to ``egl`` (offscreen rendering,
 Mesa's EGL on CPUs) for videos; it must be set before mujoco is imported, and
-importing quadstep first does that.  An explicit MUJOCO_GL is left alone.
+importing quadstep first does that.  An explicit MUJOCO_GL is left alone, unless it
+is a value MuJoCo refuses (``MUJOCO_GL=nosuch``: ``import mujoco`` would raise, and
+no training could start): then it is taken out of the environment (only rendering
+needs it) and a video says what to set instead.
 
 Layers: ``quadstep.core`` (world, CPG, ANN, controller, fitness, episodes,
 evolution, config, engines), ``quadstep.runs`` (the run directory, training,
@@ -35,8 +38,38 @@ import importlib as _importlib
 import os as _os
 import sys as _sys
 
-if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY") and "mujoco" not in _sys.modules:
-    _os.environ.setdefault("MUJOCO_GL", "egl")
+_MUJOCO_GL_OFF = ("disable", "disabled", "off", "false", "0")
+_MUJOCO_GL_PLATFORM = {"linux": ("glx", "egl", "osmesa"), "win32": ("wgl",), "darwin": ("cgl",)}
+_MUJOCO_GL_VALID = (
+    *_MUJOCO_GL_OFF,
+    *("enable", "enabled", "on", "true", "1", "glfw", ""),
+    *_MUJOCO_GL_PLATFORM.get("linux" if _sys.platform.startswith("linux") else _sys.platform, ()),
+)
+"""What mujoco (rendering/classic/gl_context.py) accepts as MUJOCO_GL, lower-cased and
+stripped; any other value makes ``import mujoco`` raise RuntimeError."""
+
+_bad_mujoco_gl: str | None = None
+"""The MUJOCO_GL that was set when quadstep was imported, if MuJoCo would have refused
+it, or it is osmesa and no libOSMesa is installed (it was taken out of the environment;
+``quadstep.viz.video`` reports it); else None."""
+
+
+def _osmesa_missing() -> bool:
+    """MUJOCO_GL=osmesa without libOSMesa: ``import mujoco`` dies in PyOpenGL (AttributeError,
+    which mujoco does not catch).  Looked up only when osmesa is asked for."""
+    import ctypes.util
+
+    return ctypes.util.find_library("OSMesa") is None
+
+
+if "mujoco" not in _sys.modules:
+    _gl = _os.environ.get("MUJOCO_GL")
+    _gl_norm = None if _gl is None else _gl.lower().strip()
+    if _gl is not None and (_gl_norm not in _MUJOCO_GL_VALID or (_gl_norm == "osmesa" and _osmesa_missing())):
+        _bad_mujoco_gl = _gl
+        del _os.environ["MUJOCO_GL"]
+    elif _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
+        _os.environ.setdefault("MUJOCO_GL", "egl")
 
 from quadstep.devices import configure_host_devices as configure_devices  # noqa: E402
 from quadstep.devices import enable_compilation_cache  # noqa: E402

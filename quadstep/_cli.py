@@ -14,15 +14,13 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
+from quadstep import constants as C
 from quadstep.errors import QuadstepError, cli_message, one_line
 
 USAGE_EXIT = 2
 """Exit code of a command given bad input (argparse's own)."""
 
-SEED_MAX = 2**32 - 1
-"""The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without jax's x64
-mode), so seed 2**32 would be seed 0 again and -1 would be 2**32 - 1, and it raises
-OverflowError beyond 64 bits."""
+SEED_MAX = C.SEED_MAX
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -157,6 +155,16 @@ def io_error(e: OSError, hint: str = "") -> int:
     where = f" ({e.filename})" if getattr(e, "filename", None) else ""
     print(f"error: {e.strerror or e}{where}{'; ' + hint if hint else ''}", file=sys.stderr)
     return 1
+
+
+def print_lines(lines: list[str]) -> None:
+    """Print lines to stdout; a reader that stops early (``| head``) just gets fewer."""
+    import os
+
+    try:
+        print("\n".join(lines), flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
 
 
 def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:

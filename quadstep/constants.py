@@ -50,3 +50,8 @@ def _assets_dir() -> Path:
 
 ASSETS_DIR = _assets_dir()
 SCENE_XML = ASSETS_DIR / "scene.xml"
+
+SEED_MAX = 2**32 - 1
+"""The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without jax's x64
+mode), so seed 2**32 would be seed 0 again and -1 would be 2**32 - 1, and it raises
+OverflowError beyond 64 bits."""

@@ -88,7 +88,16 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
     path = default_cache_dir() if path is None else str(path)
     if not path:
         return
-    Path(path).mkdir(parents=True, exist_ok=True)
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        probe = Path(path) / f".quadstep-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise DeviceError(
+            f"cache_dir={path}: cannot be used for the compilation cache ({e.strerror or e}); "
+            "choose another, or cache_dir='' to compile without it"
+        ) from None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

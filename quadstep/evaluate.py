@@ -27,7 +27,7 @@ from quadstep.errors import QuadstepError, RunError, VideoError
 from quadstep.runs.episode import ENGINES, START_SETS
 
 FLAGS = {"genome": "--genome", "start": "--start", "starts": "--starts", "engine": "--engine",
-         "seconds": "--seconds", "out": "--out"}  # fmt: skip
+         "seconds": "--seconds", "out": "--out", "cache_dir": "--cache-dir"}  # fmt: skip
 """The episode's arguments as this command's flags (for its error messages)."""
 
 
@@ -68,6 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    _cli.stop_on_signals()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return _cli.stop_code()
+    except OSError as e:  # e.g. a full disk while writing the plots or the video
+        return _cli.io_error(e)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep.runs import atomic, rundir
     from quadstep.runs.run import load
@@ -79,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else None
         if out is not None and out.exists() and not out.is_dir():
             raise RunError(f"out={out} exists and is not a directory")
+        rundir.check_writable(out or run.dir)  # before the episode runs, not after
         _cli.enable_cache(args)
         best = "" if run.best is None or args.genome else (
             f", best of generation {run.best.generation} (E {run.best.fitness:.1f})"

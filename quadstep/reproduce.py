@@ -10,7 +10,7 @@ from pathlib import Path
 from quadstep import _cli, devices
 from quadstep.errors import Interrupted, QuadstepError
 
-FLAGS = {"seeds": "--seeds", "out": "--out", "force": "--force"}
+FLAGS = {"seeds": "--seeds", "out": "--out", "force": "--force", "cache_dir": "--cache-dir"}
 """reproduce()'s arguments as this command's flags (for its error messages)."""
 
 
@@ -35,6 +35,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    _cli.stop_on_signals()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # a seed's training prints how to resume; the same command resumes
+        print("interrupted; run the same command again to continue", file=sys.stderr)
+        return _cli.stop_code()
+    except OSError as e:
+        return _cli.io_error(e, "once fixed, run the same command again to continue")
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     devices.configure_host_devices()
     from quadstep.studies import reproduction

@@ -31,6 +31,7 @@ FLAGS = {
     "checkpoint_every": "--checkpoint-every",
     "n_devices": "--devices",
     "seed": "--seed",
+    "cache_dir": "--cache-dir",
 }
 """train()'s arguments as this command's flags (for its error messages)."""
 
@@ -149,17 +150,28 @@ def _resume_hint(out: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    _cli.stop_on_signals()  # first: a SIGTERM while jax imports stops cleanly too
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before the run was set up: nothing written
+        print("interrupted", file=sys.stderr)
+        return _cli.stop_code()
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep.core import config as config_mod
     from quadstep.runs import progress, rundir, training
 
     if args.list_keys:
-        for sec, fields in config_mod.to_dict(config_mod.default_config()).items():
-            for k, v in fields.items():
-                print(f"{sec}.{k} = {json.dumps(v)}")
+        lines = [
+            f"{sec}.{k} = {json.dumps(v)}"
+            for sec, fields in config_mod.to_dict(config_mod.default_config()).items()
+            for k, v in fields.items()
+        ]
+        _cli.print_lines(lines)
         return 0
     out = None
-    _cli.stop_on_signals()
     try:
         cfg, seed, out = _plan(args)
         _cli.enable_cache(args)

@@ -325,7 +325,7 @@ def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
     out = tmp_path / "run"
     trials = []
     for k, (sig, phase) in enumerate([*plan, (None, "to the end")]):
-        if trials and trials[-1]["rc"] not in (-signal.SIGKILL, 128 + signal.SIGINT):
+        if trials and trials[-1]["rc"] not in (-signal.SIGKILL, 128 + signal.SIGINT, 128 + signal.SIGTERM):
             break  # finished (0) or refused (2): nothing left to interrupt
         fresh = not (out / "config.json").is_file()
         # --resume takes the run's config and seed from RUN_DIR; run options are given again
@@ -343,7 +343,9 @@ def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
             p.wait(timeout=600)
         else:
             if phase in ("startup", "early"):
-                _sleep(p, rng.uniform(0, STARTUP_S if phase == "startup" else EARLY_S))
+                # "early" SIGTERM: once the command's handler is in (it is its first statement)
+                low = 0.5 if sig == signal.SIGTERM else 0.0
+                _sleep(p, rng.uniform(low, STARTUP_S if phase == "startup" else EARLY_S))
             elif phase == "loop":  # once this process has checkpointed, within the loop's span
                 _wait(p, lambda t=since: _new_checkpoint(out, t) >= 0)
                 _sleep(p, rng.uniform(0, LOOP_S / 2 if sig == signal.SIGINT else LOOP_S))
@@ -409,17 +411,18 @@ GENERATIONS = 12
 
 @pytest.fixture(scope="module")
 def interrupted(tmp_path_factory, cache_dir):
-    """SIGKILL at start-up, SIGINT in the loop, SIGKILL in the loop, SIGKILL in the final
+    """SIGKILL and SIGTERM at start-up, SIGINT and SIGKILL in the loop, SIGTERM in the final
     evaluation, resumed (or started again) after each; and the uninterrupted run beside it:
-    (out, trials, reference)."""
+    (out, trials, reference).  (SIGKILL in the final evaluation: the slow test below.)"""
     tmp = tmp_path_factory.mktemp("faults")
     ref = _Reference(tmp / "reference", cache_dir, GENERATIONS)
     try:
         plan = [
             (signal.SIGKILL, "early"),
+            (signal.SIGTERM, "early"),
             (signal.SIGINT, "loop"),
             (signal.SIGKILL, "loop"),
-            (signal.SIGKILL, "final"),
+            (signal.SIGTERM, "final"),
         ]
         out, trials = _interrupt_and_resume(tmp, cache_dir, GENERATIONS, plan, seed=2026)
         yield out, trials, ref
@@ -437,9 +440,21 @@ def test_a_kill_at_start_up_leaves_a_run_that_starts_or_resumes(interrupted):
     assert trials[1]["resumed_from"] == -1  # the next launch had no checkpoint to start from
 
 
+def test_sigterm_at_start_up_and_in_the_final_evaluation_stops_cleanly(interrupted):
+    """Every phase stops with 143 and a line, no traceback: at start-up (nothing to resume yet,
+    or a run to resume), in the final evaluation (resume with the shell-quoted command)."""
+    out, trials, _ = interrupted
+    for t in (trials[1], trials[4]):
+        assert t["signal"] == "SIGTERM" and t["rc"] == 143, (t["landed"], t["log"][-2000:])
+        assert "interrupted" in t["log"] and "Traceback" not in t["log"], t["log"][-2000:]
+    assert trials[1]["landed"].startswith("startup")
+    assert trials[4]["landed"] == "final evaluation"
+    assert f"resume with: python -m quadstep.train --resume {out}" in trials[4]["log"]
+
+
 def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupted):
     out, trials, _ = interrupted
-    t = trials[1]
+    t = trials[2]
     assert t["signal"] == "SIGINT" and t["rc"] == 130, t["log"][-2000:]
     assert f"resume with: python -m quadstep.train --resume {out}" in t["log"]
     if "interrupted at generation" in t["log"]:  # it landed in the loop: a checkpoint at that generation
@@ -450,13 +465,13 @@ def test_ctrl_c_finishes_the_block_checkpoints_and_says_how_to_resume(interrupte
 
 def test_killed_runs_resume_to_the_uninterrupted_result(interrupted):
     out, trials, ref = interrupted
-    assert [t["rc"] for t in trials] == [-signal.SIGKILL, 130, -signal.SIGKILL, -signal.SIGKILL, 0], [
+    assert [t["rc"] for t in trials] == [-signal.SIGKILL, 143, 130, -signal.SIGKILL, 143, 0], [
         t["landed"] for t in trials
     ]
     # the kills landed where the plan put them: in the loop (or just after it), in the final evaluation
-    assert trials[2]["landed"].startswith("loop") or trials[2]["landed"] == "final evaluation"
-    assert trials[3]["landed"] == "final evaluation"
-    assert "every generation is done" in trials[4]["log"]  # the last resume had nothing left to evolve
+    assert trials[3]["landed"].startswith("loop") or trials[3]["landed"] == "final evaluation"
+    assert trials[4]["landed"] == "final evaluation"
+    assert "every generation is done" in trials[5]["log"]  # the last resume had nothing left to evolve
     run = json.loads((out / "run.json").read_text())
     assert len(run["resumes"]) == sum(not t["fresh"] for t in trials) >= 3 and run["finished"]
     _assert_same_run(out, ref.wait(), GENERATIONS)
@@ -489,19 +504,22 @@ def test_a_finished_run_extended_with_more_generations_is_the_longer_run(interru
 
 
 @pytest.mark.slow
-def test_many_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir):
-    """Eight SIGKILLs at seeded random moments of a 30-generation run: seven at start-up
-    or in the loop (drawn at random), the last in the final evaluation."""
-    generations = 30
+def test_twenty_kills_at_random_moments_then_the_same_result(tmp_path, cache_dir):
+    """Twenty SIGKILLs at seeded random moments of a 90-generation run, across every phase:
+    seventeen drawn from "early" (importing), "startup" (up to compiling) and "loop", then
+    three in the final evaluation; resumed after each, it ends bit for bit as the run never
+    stopped."""
+    generations = 90
     ref = _Reference(tmp_path / "reference", cache_dir, generations)
     try:
         rng = random.Random(7)
-        plan = [(signal.SIGKILL, rng.choice(["startup", "loop", "loop"])) for _ in range(7)]
-        plan.append((signal.SIGKILL, "final"))
+        plan = [(signal.SIGKILL, rng.choice(["early", "startup", "loop", "loop"])) for _ in range(17)]
+        plan += [(signal.SIGKILL, "final")] * 3
         out, trials = _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed=7)
         assert trials[-1]["rc"] == 0, trials[-1]["log"][-2000:]
-        assert all(t["rc"] in (-signal.SIGKILL, 0) for t in trials[:-1])
-        assert sum(t["rc"] == -signal.SIGKILL for t in trials) >= 6
+        assert [t["rc"] for t in trials[:-1]] == [-signal.SIGKILL] * 20, [t["landed"] for t in trials]
+        phases = {t["landed"].split(" ")[0] for t in trials[:-1]}
+        assert {"startup", "loop", "final"} <= phases, phases
         _assert_same_run(out, ref.wait(), generations)
     finally:
         ref.close()

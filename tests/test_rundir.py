@@ -52,7 +52,15 @@ def _tiny_args(run_dir: Path) -> list[str]:
     keep = ("ga.generations_per_call", "ga.elites", "rollout.n_starts", "rollout.episode_seconds",
             "success.heldout_starts", "video.width", "video.height")  # fmt: skip
     sets = [f"{k}={json.dumps(cfg[k.split('.')[0]][k.split('.')[1]])}" for k in keep]
-    return ["--population", "8", "--generations", "3", "--seed", "3", *[a for s in sets for a in ("--set", s)]]
+    return [
+        "--population",
+        "8",
+        "--generations",
+        "3",
+        "--seed",
+        "3",
+        *[a for s in sets for a in ("--set", s)],
+    ]
 
 
 def test_a_run_that_cannot_start_does_not_touch_the_run_it_would_overwrite(finished, capsys):
@@ -126,7 +134,9 @@ def test_plots_and_videos_are_written_whole_or_not_at_all(tmp_path, monkeypatch)
 
     from quadstep.viz import plots, video
 
-    rows = [{"generation": g, "best": 1.0 + g, "mean": 1.0, "std": 0.1, "best_ever": 1.0 + g} for g in range(3)]
+    rows = [
+        {"generation": g, "best": 1.0 + g, "mean": 1.0, "std": 0.1, "best_ever": 1.0 + g} for g in range(3)
+    ]
     good = plots.fitness_curve(rows, tmp_path / "fitness.png", "min").read_bytes()
 
     def full_disk(self, fh, *a, **k):
@@ -178,3 +188,39 @@ def test_a_failed_write_leaves_no_temporary_behind(tmp_path):
     with pytest.raises(OSError):
         atomic.atomic_write(target, boom)
     assert json.loads(target.read_text()) == {"a": 1} and sorted(tmp_path.iterdir()) == [target]
+
+
+def test_a_full_disk_is_one_error_line_and_the_run_resumes_to_the_same_result(
+    tiny_run, tmp_path, cache_dir, capsys, monkeypatch
+):
+    """The second checkpoint hits a full disk: one error line that says how to resume, exit 1,
+    the first checkpoint intact; the resumed run ends as the session's uninterrupted tiny run."""
+    from conftest import TINY_TRAIN
+
+    out = tmp_path / "run"
+    real_save, calls = checkpoint.save, []
+
+    def full_disk(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device", str(checkpoint.path_for(out, 3)))
+        return real_save(*a, **k)
+
+    monkeypatch.setattr(checkpoint, "save", full_disk)
+    video = ["--set", "video.width=160", "--set", "video.height=96", "--no-video"]
+    capsys.readouterr()
+    rc = train.main([*TINY_TRAIN, *video, "--out", str(out), "--cache-dir", cache_dir, "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1, err
+    assert err[0].startswith("error: No space left on device") and f"--resume {out}" in err[0], err
+    assert [g for g, _ in checkpoint.listing(out)] == [2] and not (out / rundir.BEST).exists()
+    monkeypatch.undo()
+    rc = train.main(["--resume", str(out), "--no-video", "--cache-dir", cache_dir, "-q"])
+    assert rc == 0, capsys.readouterr().err
+    ref = tiny_run[0]
+    wall = set(rundir.WALL_FIELDS)
+    rows = [{k: v for k, v in r.items() if k not in wall} for r in rundir.read_metrics(out)]
+    assert rows == [{k: v for k, v in r.items() if k not in wall} for r in rundir.read_metrics(ref)]
+    a, b = rundir.read_best(out, 400), rundir.read_best(ref, 400)
+    np.testing.assert_array_equal(a.genome, b.genome)
+    assert (a.fitness, a.generation) == (b.fitness, b.generation)

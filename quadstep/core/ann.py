@@ -57,6 +57,21 @@ class ANNConfig:
     def n_genes(self) -> int:
         return N_IN * self.hidden + self.hidden + self.hidden * N_OUT + N_OUT
 
+    def check(self) -> None:
+        """Raise ValueError for a network or prior that cannot be built."""
+        for name in ("temperature", "init_std", "prior_feed", "prior_b", "angle_scale_deg", "step_scale"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"ann.{name}={getattr(self, name)} must be a finite number")
+        if not (self.angle_scale_deg > 0 and self.step_scale > 0):
+            raise ValueError("ann.angle_scale_deg and ann.step_scale must be > 0 (input scales)")
+        if self.hidden < 1:
+            raise ValueError(f"ann.hidden={self.hidden} must be >= 1")
+        if not self.temperature > 0:
+            raise ValueError(f"ann.temperature={self.temperature} must be > 0")
+        if self.init_std < 0:
+            raise ValueError(f"ann.init_std={self.init_std} must be >= 0")
+        _prior_outputs(self)
+
 
 class ANNParams(NamedTuple):
     """Weights: w1 (7, H), b1 (H,), w2 (H, 16), b2 (16,)."""
@@ -116,17 +131,23 @@ def _logit(cfg: ANNConfig, o: float) -> float:
     return cfg.temperature * math.log(o / (1.0 - o))
 
 
-def prior_mean(cfg: ANNConfig) -> jax.Array:
-    """The genome prior's mean (n_genes,): zero weights, output biases giving
-    Feed = prior_feed and b = prior_b on every CPG."""
+def _prior_outputs(cfg: ANNConfig) -> tuple[float, float]:
+    """The output unit values (O_feed, O_b) in (0, 1) that give prior_feed and prior_b."""
     o_feed = (cfg.prior_feed + 1.5) / 3.0
     o_b = (cfg.prior_b - 1.0) / 7.0
     for name, o in (("prior_feed", o_feed), ("prior_b", o_b)):
         if not 0.0 < o < 1.0:
             raise ValueError(
-                f"ann.{name} is outside what eqs (7)-(8) can produce "
+                f"ann.{name}={getattr(cfg, name)} is outside what eqs (7)-(8) can produce "
                 "(Feed in (-1.5, 1.5), b in (1, 8)); pick a value inside."
             )
+    return o_feed, o_b
+
+
+def prior_mean(cfg: ANNConfig) -> jax.Array:
+    """The genome prior's mean (n_genes,): zero weights, output biases giving
+    Feed = prior_feed and b = prior_b on every CPG."""
+    o_feed, o_b = _prior_outputs(cfg)
     # The hidden layer of a zero-weight net outputs 0.5 everywhere, but with
     # zero hidden->output weights that does not reach the outputs.
     b2 = jnp.tile(jnp.array([_logit(cfg, o_feed), _logit(cfg, o_b)]), N_OUT // 2)

@@ -5,6 +5,11 @@ are addressed by dotted paths (``ga.population``, ``world.step_height_ratio``);
 ``override(cfg, ["ga.population=64", ...])`` returns a new config and names the
 valid keys (and the nearest one) when a key is wrong.  ``to_dict``/``from_dict``
 round-trip through JSON; every run saves its resolved config as config.json.
+
+Every value is checked against its field's type (``check_value``): no float field takes
+NaN or +-infinity (none has a meaning for them), no integer field a bool or a value
+beyond int32 (``INT_MAX``: what the compiled code counts in); ``validate`` checks that
+and each section's own limits, so a config that passes it can make a run.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +56,9 @@ class Config:
         return override(self, assignments)
 
 
+_DEFAULT = Config()
+
+
 def default_config() -> Config:
     """The defaults: they reproduce the paper on a 2-core CPU in about 11 minutes a seed."""
     return Config()
@@ -76,11 +85,59 @@ def _unknown(key: str, cfg: Config) -> ConfigError:
     return ConfigError(f"unknown config key {key!r}.{hint} Valid keys: {', '.join(valid)}")
 
 
-_KIND = {int: "an integer", float: "a number", str: "a string"}
+_KIND = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+INT_MAX = 2**31 - 1
+"""The largest value of an integer field: counts (population, generations, starts,
+steps) are int32 inside the compiled code, and MuJoCo's options are C ints."""
+
+_SHOW = 60
+"""Characters of a value that a message shows (a pasted megabyte stays one short line)."""
 
 
-def _coerce(key: str, value: Any, current: Any) -> Any:
-    kind = type(current)
+def _show(value: Any) -> str:
+    try:
+        text = repr(value)
+    except ValueError:  # an int of more digits than Python will print
+        text = f"<an integer of about {value.bit_length() * 0.30103:.0f} digits>"
+    return text if len(text) <= _SHOW else text[: _SHOW - 3] + "..."
+
+
+def _kind(key: str) -> type:
+    """The type of a field (from the defaults: a config built by hand may hold an int in a float field)."""
+    sec, _, name = key.partition(".")
+    return type(getattr(getattr(_DEFAULT, sec), name))
+
+
+def check_value(key: str, value: Any, kind: type | None = None) -> None:
+    """Raise ConfigError unless value is of the field's type (an int for a float field is
+    fine) and usable: a float finite, an int within +-INT_MAX.
+
+    No float field can take NaN or +-inf: every one is a length, a time, an angle, a
+    weight or a rate that the physics, the controller or the video computes with
+    (NaN also never equals itself, so a run with one could never be resumed).
+    """
+    kind = kind or _kind(key)
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif kind is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        raise ConfigError(f"{key}={_show(value)}: expected {_KIND.get(kind, kind.__name__)}")
+    if kind is float and not math.isfinite(value):
+        raise ConfigError(f"{key}={_show(value)}: must be a finite number (not NaN or infinity)")
+    if kind is int and not -INT_MAX - 1 <= value <= INT_MAX:
+        raise ConfigError(
+            f"{key}={_show(value)}: out of range; an integer field must be within +-{INT_MAX} (2**31 - 1)"
+        )
+
+
+def _coerce(key: str, value: Any) -> Any:
+    kind = _kind(key)
     if isinstance(value, str) and kind is not str:
         text = value.strip()
         if kind is bool:
@@ -88,22 +145,24 @@ def _coerce(key: str, value: Any, current: Any) -> Any:
                 return True
             if text.lower() in ("0", "false", "no", "off"):
                 return False
-            raise ConfigError(f"{key}={value!r}: expected true or false")
+            raise ConfigError(f"{key}={_show(value)}: expected true or false")
         try:
             value = json.loads(text)
-        except json.JSONDecodeError:
-            raise ConfigError(f"{key}={value!r}: expected {_KIND.get(kind, kind.__name__)}") from None
+        except (ValueError, RecursionError):  # not JSON; an int of > 4300 digits; [[[[...
+            try:  # what Python reads as a number: .5, 1_000, inf, nan (refused below)
+                value = kind(text) if kind in (int, float) else None
+            except ValueError:
+                value = None
+            if value is None:
+                raise ConfigError(f"{key}={_show(text)}: expected {_KIND[kind]}") from None
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if kind is bool and not isinstance(value, bool):
-        raise ConfigError(f"{key}={value!r}: expected true or false")
-    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        else:
-            raise ConfigError(f"{key}={value!r}: expected an integer")
-    if not isinstance(value, kind):
-        raise ConfigError(f"{key}={value!r}: expected {_KIND.get(kind, kind.__name__)}")
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ConfigError(f"{key}={_show(value)}: must be a finite number") from None
+    if kind is int and isinstance(value, float) and value.is_integer():
+        value = int(value)
+    check_value(key, value, kind)
     return value
 
 
@@ -118,7 +177,7 @@ def replace(cfg: Config, updates: dict[str, Any]) -> Config:
             or name not in {f.name for f in dataclasses.fields(getattr(cfg, sec))}
         ):
             raise _unknown(key, cfg)
-        sections.setdefault(sec, {})[name] = _coerce(key, value, getattr(getattr(cfg, sec), name))
+        sections.setdefault(sec, {})[name] = _coerce(key, value)
     return dataclasses.replace(
         cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv) for s, kv in sections.items()}
     )
@@ -137,23 +196,53 @@ def override(cfg: Config, assignments: list[str]) -> Config:
 
 def from_dict(d: dict[str, Any], base: Config | None = None) -> Config:
     """Config from a nested dict (as to_dict/config.json writes); unknown keys are errors."""
+    if not isinstance(d, dict):
+        raise ConfigError(
+            f'a config must be a mapping of sections ({{"ga": {{"population": 64}}, ...}}), '
+            f"not {_json_kind(d)}"
+        )
     flat = {}
     for sec, fields in d.items():
         if not isinstance(fields, dict):
-            raise ConfigError(f"config section {sec!r} must be a mapping of fields")
+            raise ConfigError(
+                f'config section {sec!r} must be a mapping of fields ({{"field": value, ...}}), '
+                f"not {_json_kind(fields)}"
+            )
         for name, value in fields.items():
             flat[f"{sec}.{name}"] = value
     return replace(base or Config(), flat)
 
 
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in words."""
+    kinds = {list: "a list", str: "a string", bool: "true/false", type(None): "null", dict: "a mapping"}
+    kind = kinds.get(type(value), "a number" if isinstance(value, int | float) else type(value).__name__)
+    return f"{kind} ({_show(value)})"
+
+
 def load(path: str | Path) -> Config:
+    """The config in a JSON file (as ``save`` and every run's config.json write it)."""
     p = Path(path)
     try:
-        d = json.loads(p.read_text())
+        text = p.read_text(encoding="utf-8-sig")
+        d = json.loads(text)
     except FileNotFoundError:
         raise ConfigError(f"config file {p} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(
+            f"config file {p} is a directory; name a JSON file (e.g. a run's config.json)"
+        ) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {e.start}); it must be JSON") from None
+    except OSError as e:
+        raise ConfigError(f"config file {p} cannot be read: {e.strerror or e}") from None
     except json.JSONDecodeError as e:
-        raise ConfigError(f"config file {p} is not valid JSON: {e}") from None
+        what = "is empty" if not text.strip() else f"is not valid JSON: {e}"
+        raise ConfigError(f"config file {p} {what}") from None
+    except RecursionError:
+        raise ConfigError(f"config file {p} is JSON nested too deeply to read") from None
+    except ValueError:  # what json.loads raises for an integer of more than 4300 digits
+        raise ConfigError(f"config file {p} holds a number too long to read (over 4300 digits)") from None
     return from_dict(d)
 
 
@@ -161,22 +250,51 @@ def save(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
 
 
+def check_values(cfg: Config) -> None:
+    """Raise ConfigError unless every section is its dataclass and every field holds a value
+    of its type that can be computed with (``check_value``): what ``replace`` ensures, for a
+    config built by hand (``dataclasses.replace``, the constructors)."""
+    if not isinstance(cfg, Config):
+        raise ConfigError(f"expected a quadstep Config, not {type(cfg).__name__}")
+    for sec in dataclasses.fields(_DEFAULT):
+        section, kind = getattr(cfg, sec.name), type(getattr(_DEFAULT, sec.name))
+        if not isinstance(section, kind):
+            raise ConfigError(
+                f"config section {sec.name} is a {type(section).__name__}, not a {kind.__name__}"
+            )
+        for f in dataclasses.fields(section):
+            check_value(f"{sec.name}.{f.name}", getattr(section, f.name))
+
+
 def validate(cfg: Config) -> None:
     """Raise ConfigError for any value that cannot make a run."""
     from quadstep.core import world as world_mod
     from quadstep.core.evolve import STRATEGIES, make_strategy
 
+    check_values(cfg)
     try:
         world_mod.check(cfg.world)
         cfg.cpg.check(b_min=1.0)
         cfg.fitness.check()
         cfg.rollout.check()
         cfg.video.check()
+        cfg.ann.check()
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    steps = cfg.rollout.episode_seconds / cfg.world.timestep
+    if steps > INT_MAX:
+        raise ConfigError(
+            f"rollout.episode_seconds={cfg.rollout.episode_seconds} / world.timestep={cfg.world.timestep} "
+            f"is {steps:.3g} steps an episode: must be <= {INT_MAX} (steps are counted in int32)"
+        )
     ga = cfg.ga
     if ga.population < 2:
         raise ConfigError(f"ga.population={ga.population} must be >= 2")
+    if ga.population * cfg.rollout.n_starts > INT_MAX:
+        raise ConfigError(
+            f"ga.population={ga.population} x rollout.n_starts={cfg.rollout.n_starts} episodes a "
+            f"generation: must be <= {INT_MAX} (they are indexed in int32)"
+        )
     if ga.generations < 1:
         raise ConfigError(f"ga.generations={ga.generations} must be >= 1")
     if ga.generations_per_call < 1:
@@ -197,12 +315,6 @@ def validate(cfg: Config) -> None:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
     if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0:
         raise ConfigError("ga.champion_candidates and ga.champion_starts must be >= 0")
-    if not (cfg.ann.angle_scale_deg > 0 and cfg.ann.step_scale > 0):
-        raise ConfigError("ann.angle_scale_deg and ann.step_scale must be > 0 (input scales)")
-    if cfg.ann.hidden < 1:
-        raise ConfigError(f"ann.hidden={cfg.ann.hidden} must be >= 1")
-    if not cfg.ann.temperature > 0:
-        raise ConfigError(f"ann.temperature={cfg.ann.temperature} must be > 0")
     try:  # the strategy's own constraints (e.g. open_es needs an even population)
         make_strategy(ga, cfg.ann.n_genes)
     except ValueError as e:

@@ -24,6 +24,8 @@ make (eq 8: b in [1, 8]); with the defaults 1.5 < 1.8 < 2 <= 1 + b.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -77,6 +79,12 @@ class CPGConfig:
 
     def check(self, b_min: float = 1.0) -> None:
         """Raise ValueError unless Matsuoka's oscillation condition holds for b >= b_min."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"cpg.{f.name}={value} must be a finite number")
+        if self.tau <= 0 or self.tau_prime <= 0 or self.substeps < 1:
+            raise ValueError("cpg.tau and cpg.tau_prime must be > 0 and cpg.substeps >= 1.")
         lo = 1.0 + self.tau / self.tau_prime
         hi = 1.0 + b_min
         if not (lo < self.a < hi):
@@ -88,8 +96,6 @@ class CPGConfig:
         for name in ("swing_feed", "lift_feed"):
             if getattr(self, name) not in ("same", "opposite"):
                 raise ValueError(f"cpg.{name}={getattr(self, name)!r}: choose 'same' or 'opposite'")
-        if self.tau <= 0 or self.tau_prime <= 0 or self.substeps < 1:
-            raise ValueError("cpg.tau and cpg.tau_prime must be > 0 and cpg.substeps >= 1.")
 
 
 class CPGState(NamedTuple):

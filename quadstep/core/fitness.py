@@ -46,6 +46,9 @@ class FitnessConfig:
     at_goal: str = "end"
 
     def check(self) -> None:
+        for name in ("distance_unit", "min_denominator", "tilt_limit_deg"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"fitness.{name}={getattr(self, name)} must be a finite number")
         if not self.distance_unit > 0:
             raise ValueError(f"fitness.distance_unit={self.distance_unit} must be > 0 (metres)")
         if not self.min_denominator > 0:

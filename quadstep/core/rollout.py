@@ -13,6 +13,8 @@ the draw.  Each start perturbs the CPGs' initial states and, a little, the pose.
 
 from __future__ import annotations
 
+import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -55,15 +57,20 @@ class RolloutConfig:
     aggregate: str = "min"
 
     def check(self) -> None:
+        for name in ("episode_seconds", "cpg_init_scale", "yaw_noise_deg", "pos_noise", "joint_noise_deg"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"rollout.{name}={getattr(self, name)} must be a finite number")
         if not self.episode_seconds > 0:
             raise ValueError(f"rollout.episode_seconds={self.episode_seconds} must be > 0")
         if self.n_starts < 1:
             raise ValueError(f"rollout.n_starts={self.n_starts} must be >= 1")
-        if self.aggregate not in ("mean", "min") and not (
-            self.aggregate.startswith("q") and self.aggregate[1:].isdigit()
-        ):
+        if self.aggregate in ("mean", "min"):
+            return
+        q = re.fullmatch(r"q([0-9]{1,3})", self.aggregate)
+        if q is None or int(q[1]) > 100:
             raise ValueError(
-                f"rollout.aggregate={self.aggregate!r}: choose 'mean', 'min' or 'qNN' (e.g. 'q25')"
+                f"rollout.aggregate={self.aggregate!r}: choose 'mean', 'min' or 'qNN', the NN-th "
+                "percentile, NN an integer from 0 to 100 (e.g. 'q25')"
             )
 
 

@@ -9,6 +9,8 @@ quarter of leg B" holds whatever leg the MJCF describes.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -135,8 +137,26 @@ def _leg_b_length(model: mujoco.MjModel) -> float:
     return float(np.linalg.norm(model.site_pos[sid] - model.jnt_pos[jid]))
 
 
+MAX_EXTENT = 1000.0
+"""The largest length of the world (m): the step's place and size, the goal's place and
+radius.  MJX computes in float32 (about 7 digits), so a longer world would lose the
+fraction of a millimetre that a foot's contact with the step's edge needs."""
+
+MIN_SIZE = 1e-3
+"""The smallest height, width and depth of the step (m): below a millimetre it is no step
+(and MuJoCo refuses a size that rounds to 0)."""
+
+_INT_MAX = 2**31 - 1  # MuJoCo's options are C ints
+
+
 def check(cfg: WorldConfig) -> None:
     """Raise WorldError for a config no world can be built from."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise WorldError(f"world.{f.name}={value} must be a finite number (not NaN or infinity)")
+        if isinstance(value, int) and not isinstance(value, bool) and not -_INT_MAX - 1 <= value <= _INT_MAX:
+            raise WorldError(f"world.{f.name}={value} is out of range (must be within +-{_INT_MAX})")
     if not cfg.step_height_ratio > 0:
         raise WorldError(
             f"world.step_height_ratio={cfg.step_height_ratio} must be > 0 "
@@ -153,6 +173,19 @@ def check(cfg: WorldConfig) -> None:
         raise WorldError(f"world.goal_x={cfg.goal_x} must lie beyond the step (step_x={cfg.step_x})")
     if cfg.goal_x >= cfg.step_x + cfg.step_depth:
         raise WorldError("world.goal_x must lie on the step: < step_x + step_depth")
+    for name in ("step_depth", "step_width"):
+        if not getattr(cfg, name) >= MIN_SIZE:
+            raise WorldError(f"world.{name}={getattr(cfg, name)} must be >= {MIN_SIZE:g} m (the step's size)")
+    if not abs(cfg.goal_y) < cfg.step_width / 2:
+        raise WorldError(
+            f"world.goal_y={cfg.goal_y} must lie on the step: |goal_y| < step_width / 2 = {cfg.step_width / 2:g}"
+        )
+    for name in ("step_x", "step_depth", "step_width", "goal_x", "goal_y", "goal_radius"):
+        if abs(getattr(cfg, name)) > MAX_EXTENT:
+            raise WorldError(
+                f"world.{name}={getattr(cfg, name)} is too far: world lengths must be within "
+                f"{MAX_EXTENT:g} m (MJX computes in float32)"
+            )
     if not (cfg.timestep > 0 and cfg.goal_radius > 0):
         raise WorldError("world.timestep and world.goal_radius must be > 0")
     if cfg.iterations < 1 or cfg.ls_iterations < 1:
@@ -174,10 +207,18 @@ def load(cfg: WorldConfig | None = None) -> World:
         raise WorldError(f"MJCF file {mjcf_path(cfg)} does not compile: {e}") from None
     leg_b = _leg_b_length(base)
     height = cfg.step_height_ratio * leg_b
+    if not height >= MIN_SIZE:
+        raise WorldError(
+            f"world.step_height_ratio={cfg.step_height_ratio} makes a step {height:.3g} m high "
+            f"(leg B is {leg_b:.3g} m): it must be >= {MIN_SIZE:g} m"
+        )
 
     step = spec.geom(C.STEP_GEOM)
     if step is None:
         raise WorldError(f"the MJCF has no geom named {C.STEP_GEOM!r}")
+    for name in (C.STEP_EDGE_SITE, C.GOAL_SITE):
+        if spec.site(name) is None:
+            raise WorldError(f"the MJCF has no site named {name!r} (see constants.py)")
     step.size = [cfg.step_depth / 2, cfg.step_width / 2, height / 2]
     step.pos = [cfg.step_x + cfg.step_depth / 2, 0.0, height / 2]
     spec.site(C.STEP_EDGE_SITE).pos = [cfg.step_x, 0.0, 0.0]
@@ -194,7 +235,13 @@ def load(cfg: WorldConfig | None = None) -> World:
         for j in spec.joints:
             if j.type == mujoco.mjtJoint.mjJNT_HINGE:
                 j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
-    model = spec.compile()
+    try:
+        model = spec.compile()
+    except Exception as e:  # MuJoCo's ValueError, e.g. a size it cannot use
+        raise WorldError(
+            f"MJCF file {mjcf_path(cfg)} does not compile with this world config "
+            f"(world.step_*, world.goal_*): {e}"
+        ) from None
 
     sensor = {}
     for i in range(model.nsensor):

@@ -120,11 +120,14 @@ class Reporter:
         if self.mode == "quiet":
             return
         if self._emit is not None:
-            self._emit(message)
+            try:
+                self._emit(message)
+            except BrokenPipeError:
+                self._broken(sys.stdout)
             return
         with self._lock:
             self._clear()
-            print(message, file=self.stream, flush=True)
+            self._write(message + "\n")
             self._draw()
 
     # -- generations ---------------------------------------------------------------------
@@ -159,8 +162,8 @@ class Reporter:
             self._thread.join(timeout=2)
         with self._lock:
             if self._shown:
-                print(file=self.stream, flush=True)
                 self._shown = False
+                self._write("\n")
             self._state = None
         if self._tb is not None:
             self._tb.flush()
@@ -184,14 +187,43 @@ class Reporter:
         else:
             left_now = max(0.0, left - (time.monotonic() - at))
         width = shutil.get_terminal_size((100, 24)).columns
-        self.stream.write("\r" + bar_line(row, total, sps, left_now, width))
-        self.stream.flush()
-        self._shown = True
+        self._shown = self._write("\r" + bar_line(row, total, sps, left_now, width))
 
     def _clear(self) -> None:
         if self._shown:
-            self.stream.write("\r\x1b[2K")
             self._shown = False
+            self._write("\r\x1b[2K")
+
+    # -- a closed stream -------------------------------------------------------------------
+    def _write(self, text: str) -> bool:
+        """Write and flush text; False (and quiet from now on) if the reader has gone."""
+        if self.mode == "quiet":
+            return False
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except BrokenPipeError:  # python -m quadstep.train | head -1: the run goes on, silently
+            self._broken(self.stream)
+            return False
+        return True
+
+    def _broken(self, stream: TextIO) -> None:
+        """The reader of stream has gone: print nothing more.  If it is the process's stdout,
+        point its file descriptor at os.devnull, so that what is still buffered in it (and
+        the interpreter's flush at exit) goes nowhere instead of raising again."""
+        import os
+
+        self.mode = "quiet"
+        self._state = None
+        self._shown = False
+        if stream is sys.stdout or stream is sys.__stdout__:
+            try:
+                fd = stream.fileno()
+                null = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, fd)
+                os.close(null)
+            except (AttributeError, ValueError, OSError):  # no real descriptor (a capture)
+                pass
 
     def _tick(self) -> None:
         while not self._stop.wait(self._refresh_s):

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from quadstep import __version__, devices
+from quadstep import constants as C
 from quadstep.errors import Interrupted, RunError
 from quadstep.runs import checkpoint, progress, rundir
 
@@ -134,6 +135,8 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
     from quadstep.core import world as world_mod
 
     config_mod.validate(cfg)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= C.SEED_MAX:
+        raise RunError(f"seed={seed!r}: a seed is an integer from 0 to {C.SEED_MAX} (2**32 - 1)")
     if checkpoint_every is not None and checkpoint_every < 1:
         raise RunError(f"checkpoint_every={checkpoint_every}: must be >= 1 (generations)")
     if keep < 1:
