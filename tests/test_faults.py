@@ -477,7 +477,9 @@ def test_killed_runs_resume_to_the_uninterrupted_result(interrupted):
     _assert_same_run(out, ref.wait(), GENERATIONS)
 
 
-def test_a_finished_run_extended_with_more_generations_is_the_longer_run(interrupted, tmp_path, cache_dir):
+def test_a_finished_run_extended_with_more_generations_is_the_longer_run(
+    interrupted, tmp_path, cache_dir, capsys
+):
     """--resume RUN --generations N: a run of 7 generations (its last block half masked),
     extended to 12, ends bit for bit as the run started with 12."""
     _, _, ref = interrupted
@@ -494,13 +496,17 @@ def test_a_finished_run_extended_with_more_generations_is_the_longer_run(interru
     assert f"extending {out} from 7 to {GENERATIONS} generations" in log
     assert json.loads((out / "config.json").read_text())["ga"]["generations"] == GENERATIONS
     _assert_same_run(out, ref.wait(), GENERATIONS)
-    # and it cannot be shortened again, nor resumed with another setting
-    p = _launch(["--resume", str(out), "--generations", "4"], cache_dir, tmp_path / "y.txt")
-    assert p.wait(timeout=600) == 2
-    assert "extended, not shortened" in (tmp_path / "y.txt").read_text()
-    p = _launch(["--resume", str(out), "--set", "ga.mutation_std=0.1"], cache_dir, tmp_path / "z.txt")
-    assert p.wait(timeout=600) == 2
-    assert "ga.mutation_std" in (tmp_path / "z.txt").read_text()
+    # and it cannot be shortened again, nor resumed with another setting (refused in this
+    # process: the command's own code path, without a second jax start-up)
+    import quadstep.train as train_cli
+
+    for args, says in (
+        (["--generations", "4"], "extended, not shortened"),
+        (["--set", "ga.mutation_std=0.1"], "ga.mutation_std"),
+    ):
+        capsys.readouterr()
+        assert train_cli.main(["--resume", str(out), *args, "--cache-dir", ""]) == 2
+        assert says in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -63,14 +63,40 @@ def _tiny_args(run_dir: Path) -> list[str]:
     ]
 
 
-def test_a_run_that_cannot_start_does_not_touch_the_run_it_would_overwrite(finished, capsys):
-    """--overwrite with a population whose generation would not fit in memory: refused before
+@pytest.mark.parametrize(
+    "extra, fragments",
+    [
+        (["--population", "10000000"], ["ga.population", "memory"]),  # passed validation, then OOM
+        (["--generations", "3000000000"], ["ga.generations"]),  # an int32 overflow inside jax
+    ],
+    ids=["population 1e7", "generations 3e9"],
+)
+def test_a_run_that_cannot_start_does_not_touch_the_run_it_would_overwrite(
+    finished, capsys, extra, fragments
+):
+    """--overwrite with a value that passes the flag's type but cannot run: refused before
     anything is compiled or deleted."""
     before = _snapshot(finished)
-    rc, err = _main(
-        [*_tiny_args(finished), "--population", "10000000", "--out", str(finished), "--overwrite"], capsys
-    )
-    _refused(rc, err, "ga.population", "memory")
+    rc, err = _main([*_tiny_args(finished), *extra, "--out", str(finished), "--overwrite"], capsys)
+    _refused(rc, err, *fragments)
+    assert _snapshot(finished) == before
+
+
+def test_places_that_cannot_be_written_are_found_before_any_work(finished, tmp_path, capsys):
+    """--out or --cache-dir under a regular file: one line, before training or an episode runs."""
+    import quadstep.evaluate as evaluate
+
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    rc, err = _main([*_tiny_args(finished), "--out", str(a_file / "run")], capsys)
+    _refused(rc, err, "--out", "not a directory")
+    capsys.readouterr()
+    rc = train.main([*_tiny_args(finished), "--out", str(tmp_path / "new"), "--cache-dir", str(a_file / "c")])
+    _refused(rc, capsys.readouterr().err, "--cache-dir", "cannot be used for the compilation cache")
+    assert not (tmp_path / "new").exists()
+    before = _snapshot(finished)
+    rc = evaluate.main([str(finished), "--out", str(a_file / "ev"), "--cache-dir", ""])
+    _refused(rc, capsys.readouterr().err, "not a directory")
     assert _snapshot(finished) == before
 
 
@@ -224,3 +250,25 @@ def test_a_full_disk_is_one_error_line_and_the_run_resumes_to_the_same_result(
     a, b = rundir.read_best(out, 400), rundir.read_best(ref, 400)
     np.testing.assert_array_equal(a.genome, b.genome)
     assert (a.fitness, a.generation) == (b.fitness, b.generation)
+
+
+def test_a_run_with_a_damaged_history_and_summary_resumes(tiny_run, tmp_path, cache_dir):
+    """Killed in its final stage after best_history.npz was truncated and summary.json torn: the
+    resume rebuilds the history from the checkpoint and redoes the final stage, to the same
+    champion and held-out judgement."""
+    from conftest import run_cli
+
+    d = tmp_path / "run"
+    shutil.copytree(tiny_run[0], d)
+    ref = json.loads((d / rundir.SUMMARY).read_text())
+    h = d / rundir.HISTORY
+    h.write_bytes(h.read_bytes()[: h.stat().st_size // 2])
+    (d / rundir.SUMMARY).write_text('{"best_fitness": 1')
+    meta = json.loads((d / rundir.RUN).read_text())
+    meta.pop("finished")
+    (d / rundir.RUN).write_text(json.dumps(meta))
+    p = run_cli("train", ["--resume", str(d), "--no-video", "-q"], cache_dir)
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = json.loads((d / rundir.SUMMARY).read_text())
+    assert got["heldout"] == ref["heldout"] and got["champion"] == ref["champion"]
+    assert rundir.read_history(d) and json.loads((d / rundir.RUN).read_text())["finished"]
