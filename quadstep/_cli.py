@@ -12,7 +12,7 @@ import argparse
 import signal
 import sys
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NoReturn
 
 from quadstep import constants as C
 from quadstep.errors import QuadstepError, cli_message, one_line
@@ -27,7 +27,7 @@ class ArgumentParser(argparse.ArgumentParser):
     """argparse's parser, but a bad command line is one ``error:`` line (exit 2), as bad
     input is everywhere else, not a usage block."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:  # type: ignore[override]
         self.exit(USAGE_EXIT, f"error: {one_line(message)} (see {self.prog} --help)\n")
 
 

@@ -1,11 +1,15 @@
-"""One evolution run: set up, start or resume, evolve block by block, judge the champion.
+"""One evolution run: check, plan, compile, write, evolve block by block, judge the champion.
 
-``train`` is the whole of it, in named steps: ``_setup`` (everything that can be
-checked before the run directory is touched), ``_start`` (a fresh run directory,
-or a checked resume from its newest checkpoint), ``_evolve`` (compile the block of
-generations, then the host loop around it: metrics, history, checkpoints,
-progress, signals) and ``_finish`` (the champion, best.npz, the final judgement,
-summary.json, run.json "finished").  What each file holds: ``quadstep.runs.rundir``.
+``train`` is the whole of it, in named steps, none of which writes before the run is
+known to start: ``_setup`` (the config, the seed, the MJCF, the devices, a memory
+estimate), ``_plan`` (a fresh run directory checked, or the run to resume read and
+checked: its config, seed, devices and newest checkpoint), ``_compile`` (the block of
+generations); then ``_begin`` (the first writes: the directory made and locked, a
+replaced run's files cleared, run.json, config.json, metrics.csv), ``_evolve`` (the host
+loop around the compiled block: metrics, history, checkpoints, progress, signals) and
+``_finish`` (the champion, best.npz, the final judgement, summary.json, run.json
+"finished").  The run directory is locked (``rundir.lock``) from the first moment it
+exists to the end.  What each file holds: ``quadstep.runs.rundir``.
 
 jax is imported inside functions: on CPU, XLA's device count must be set
 (``quadstep.devices.configure_host_devices``) before the first import of jax.
