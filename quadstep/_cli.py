@@ -159,12 +159,12 @@ def io_error(e: OSError, hint: str = "") -> int:
 
 def print_lines(lines: list[str]) -> None:
     """Print lines to stdout; a reader that stops early (``| head``) just gets fewer."""
-    import os
+    from quadstep.runs import progress
 
     try:
         print("\n".join(lines), flush=True)
     except BrokenPipeError:
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        progress.reader_gone(sys.stdout)
 
 
 def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:

@@ -208,22 +208,11 @@ class Reporter:
         return True
 
     def _broken(self, stream: TextIO) -> None:
-        """The reader of stream has gone: print nothing more.  If it is the process's stdout,
-        point its file descriptor at os.devnull, so that what is still buffered in it (and
-        the interpreter's flush at exit) goes nowhere instead of raising again."""
-        import os
-
+        """The reader of stream has gone: print nothing more (``reader_gone``)."""
         self.mode = "quiet"
         self._state = None
         self._shown = False
-        if stream is sys.stdout or stream is sys.__stdout__:
-            try:
-                fd = stream.fileno()
-                null = os.open(os.devnull, os.O_WRONLY)
-                os.dup2(null, fd)
-                os.close(null)
-            except (AttributeError, ValueError, OSError):  # no real descriptor (a capture)
-                pass
+        reader_gone(stream)
 
     def _tick(self) -> None:
         while not self._stop.wait(self._refresh_s):
@@ -231,6 +220,21 @@ class Reporter:
                 if self._state is not None:
                     self._clear()
                     self._draw()
+
+
+def reader_gone(stream: TextIO) -> None:
+    """The reader of stream has gone (``| head``).  If it is the process's stdout, point its
+    file descriptor at os.devnull, so that what is still buffered in it (and the
+    interpreter's flush at exit) goes nowhere instead of raising BrokenPipeError again."""
+    import os
+
+    if stream is sys.stdout or stream is sys.__stdout__:
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, stream.fileno())
+            os.close(null)
+        except (AttributeError, ValueError, OSError):  # no real descriptor (a capture)
+            pass
 
 
 def _tb_tag(key: str) -> str:
