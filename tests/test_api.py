@@ -78,3 +78,20 @@ def test_train_returns_the_run_it_wrote(tiny_run):
     assert run.summary["heldout"]["starts"] == run.cfg.success.heldout_starts
     assert run.best.fitness == run.summary["best_fitness"]
     assert run.best.generation in [g for g, _, _ in run.history]  # the champion was a best-so-far record
+
+
+def test_no_library_module_imports_a_command_line():
+    """Command lines are argparse and main only; nothing else in the package imports them."""
+    import re
+
+    clis = ("train", "evaluate", "bench", "reproduce")
+    pattern = re.compile(rf"^\s*(?:from quadstep import .*\b({'|'.join(clis)})\b|"
+                         rf"(?:from|import) quadstep\.({'|'.join(clis)})\b)", re.M)  # fmt: skip
+    pkg = ROOT / "quadstep"
+    offenders = [
+        str(p.relative_to(ROOT))
+        for p in pkg.rglob("*.py")
+        if p.parent != pkg or p.stem not in clis
+        if pattern.search(p.read_text())
+    ]
+    assert not offenders, offenders
