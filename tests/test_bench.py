@@ -58,6 +58,9 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     profile = {row["engine"]: row for row in res["main"] if "physics only" in row["engine"]}
     assert {"mjx physics only", "native physics only"} <= profile.keys(), list(profile)
     assert all(_positive(row["env_steps_per_s"]) for row in profile.values())
+    # the issue-12 headline fields: training over the open-loop ceiling, and the warm start
+    assert _positive(res["train_over_open_loop"]) and _positive(res["warm_start_s"])
+    assert "native open-loop ceiling" in r.stdout
     scaled = [row for row in res["scaling"] if row.get("episode_s") == 0.05]
     assert [row["engine"] for row in scaled] == ["mjx", "native"], res["scaling"]
     assert all(_positive(row["env_steps_per_s"]) for row in scaled)

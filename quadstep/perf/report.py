@@ -89,6 +89,14 @@ def ratio_line(res: dict[str, Any]) -> str:
     )
 
 
+def ceiling_line(res: dict[str, Any]) -> str:
+    """Training's throughput (the MJX generation) over the native open-loop ceiling, and the warm start."""
+    return (
+        f"training (MJX) / native open-loop ceiling: {res['train_over_open_loop']:.2f}x; "
+        f"warm start {res['warm_start_s']:.1f} s"
+    )
+
+
 def scaling_line(key: str, value: float, rows: list[dict[str, Any]]) -> str:
     """One scaling row: MJX's figures, and native's speed and the ratio when it ran."""
     mj = rows[0]

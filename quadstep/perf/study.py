@@ -131,8 +131,18 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
             log(report.row_line(r["engine"], r))
     if "native" in by:
         log(report.ratio_line(res))
+    res["warm_start_s"] = mj["warm_start"]["total_s"]
+    ceiling = by.get(OPEN_LOOP_CEILING)
+    if ceiling is not None:
+        res["train_over_open_loop"] = mj["env_steps_per_s"] / ceiling["env_steps_per_s"]
+        log(report.ceiling_line(res))
     res["main"] = rows
     return res
+
+
+OPEN_LOOP_CEILING = "native physics only, one call"
+"""The row of the open-loop ceiling: bare native physics, the whole episode in one
+``mujoco.batch`` call on every thread, constant controls: what this machine can do for this model."""
 
 
 def _scaling(world: World, s: BenchSettings, log: Log) -> list[dict[str, Any]]:
