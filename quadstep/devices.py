@@ -88,11 +88,11 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
     path = default_cache_dir() if path is None else str(path)
     if not path:
         return
+    from quadstep.runs import atomic
+
     try:
         Path(path).mkdir(parents=True, exist_ok=True)
-        probe = Path(path) / f".quadstep-probe-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        atomic.check_can_write(Path(path))
     except OSError as e:
         raise DeviceError(
             f"cache_dir={path}: cannot be used for the compilation cache ({e.strerror or e}); "

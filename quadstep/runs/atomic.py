@@ -24,13 +24,34 @@ def _fsync_dir(d: Path) -> None:
             os.close(fd)
 
 
+def temporary(path: Path, keep_suffix: bool = False) -> Path:
+    """The temporary file beside ``path`` that a write goes to first: ``.NAME.tmp-PID`` (with
+    ``keep_suffix``, ``.STEM.tmp-PID.SUFFIX``, for writers that choose a format by it)."""
+    if keep_suffix:
+        return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def is_temporary(name: str) -> bool:
+    """A file name that ``temporary`` makes: what a killed writer leaves behind."""
+    return name.startswith(".") and ".tmp-" in name
+
+
+def check_can_write(directory: Path) -> None:
+    """Raise OSError unless this process can create a file in ``directory`` (tried, then
+    removed: permission bits alone do not say it, e.g. as root or on a read-only mount)."""
+    probe = directory / f".quadstep-probe-{os.getpid()}"
+    probe.write_bytes(b"")
+    probe.unlink()
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any]) -> Path:
     """Write ``path`` via ``write(fh)`` into a temporary file, fsync it, rename it over path.
 
     The temporary file is removed if ``write`` raises (or the process is interrupted).
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = temporary(path)
     try:
         with open(tmp, "wb") as fh:
             write(fh)
@@ -65,7 +86,7 @@ def remove_temporaries(*dirs: str | Path) -> list[Path]:
     """Delete the temporary files that a killed writer left in these directories."""
     removed = []
     for d in map(Path, dirs):
-        for p in d.glob(".*.tmp-*") if d.is_dir() else []:
+        for p in [p for p in d.iterdir() if is_temporary(p.name)] if d.is_dir() else []:
             with contextlib.suppress(OSError):
                 p.unlink()
                 removed.append(p)

@@ -179,10 +179,8 @@ def check_writable(out: str | Path) -> None:
         base = base.parent
     if not base.is_dir():
         raise RunError(f"out={out}: {base} is not a directory")
-    probe = base / f".quadstep-probe-{os.getpid()}"
     try:
-        probe.write_bytes(b"")
-        probe.unlink()
+        atomic.check_can_write(base)
     except OSError as e:
         raise RunError(f"out={out}: cannot write in {base} ({e.strerror}); choose another out=") from None
 
@@ -207,16 +205,6 @@ def clear(out: Path) -> list[Path]:
         with contextlib.suppress(OSError):  # not empty: someone else's files are in it
             (out / d).rmdir()
     return removed
-
-
-def prepare(out: str | Path, overwrite: bool) -> Path:
-    """Create the run directory out for a new run (``check_target``), replacing a run already
-    there if ``overwrite`` (``clear``)."""
-    out = Path(out)
-    check_target(out, overwrite)
-    out.mkdir(parents=True, exist_ok=True)
-    clear(out)
-    return out
 
 
 def remove_temporaries(out: str | Path) -> list[Path]:

@@ -279,7 +279,7 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
             "a run can be extended, not shortened below what it has done"
         )
     done = ck is not None and ck.generation >= total
-    if meta.get("finished") and done and _readable(s.out / rundir.SUMMARY):
+    if meta.get("finished") and done and _summary_readable(s.out):
         log(f"{s.out} holds a finished run (generation {ck.generation}); nothing to resume")
         return _Start(meta, ck, resumed=True, finished=True)
     was = rundir.saved_generations(s.out)
@@ -299,10 +299,10 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history)
 
 
-def _readable(path: Path) -> bool:
+def _summary_readable(out: Path) -> bool:
     """summary.json is there and parses: a run whose summary is damaged redoes its final stage."""
     try:
-        return rundir.read_summary(path.parent) is not None
+        return rundir.read_summary(out) is not None
     except RunError:
         return False
 

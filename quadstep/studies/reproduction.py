@@ -115,7 +115,9 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
         return "train"
     retrain = f"pass force=True to retrain seed {seed} there, or move it away"
     if not (d / rundir.CONFIG).is_file():
-        others = sorted(p.name for p in d.iterdir() if p.name != rundir.RUN and not _temporary(p.name))
+        others = sorted(
+            p.name for p in d.iterdir() if p.name != rundir.RUN and not atomic.is_temporary(p.name)
+        )
         if others:
             shown = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
             raise RunError(
@@ -161,11 +163,6 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
             "or choose another out="
         )
     return "extend" if g_have < g_want else "keep"
-
-
-def _temporary(name: str) -> bool:
-    """A temporary file an atomic write left behind (``atomic``: ``.NAME.tmp-PID``)."""
-    return name.startswith(".") and ".tmp-" in name
 
 
 def recorded_wall(run_dir: str | Path, meta: dict[str, Any] | None = None) -> float:

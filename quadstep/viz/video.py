@@ -320,7 +320,9 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{path}: write .mp4 or .gif")
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    from quadstep.runs import atomic
+
+    tmp = atomic.temporary(path, keep_suffix=True)  # ffmpeg picks the container by the suffix
     try:
         _encode(tmp, frames, fps)
         os.replace(tmp, path)
