@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
 
 from quadstep import constants as C
@@ -130,22 +130,42 @@ def enable_cache(args: argparse.Namespace) -> None:
 
 
 _stopped_by = [signal.SIGINT]
+_RETRY_S = 0.25
+"""Seconds between raises of a stop that has not arrived yet (see ``stop_on_signals``)."""
 
 
 def stop_on_signals() -> None:
-    """From here on SIGTERM stops the command as Ctrl-C does (KeyboardInterrupt in the main
-    thread), so that every phase (start-up, compiling, the final evaluation) ends cleanly;
-    ``stop_code()`` is then 128 + the signal (130 for SIGINT, 143 for SIGTERM)."""
+    """From here on SIGINT and SIGTERM stop the command with KeyboardInterrupt in the main
+    thread, so that every phase (start-up, compiling, the final evaluation) ends cleanly;
+    ``stop_code()`` is then 128 + the signal (130 for SIGINT, 143 for SIGTERM).
+
+    Python ignores an exception raised while it runs a gc callback or a ``__del__`` (jax
+    registers a gc callback, and a signal during start-up often lands in it), so the stop is
+    raised again every ``_RETRY_S`` s until ``stop_code()`` says it arrived, and the
+    swallowed one is not printed as a traceback."""
 
     def stop(signum: int, frame: object) -> None:
         _stopped_by[0] = signum
+        signal.setitimer(signal.ITIMER_REAL, _RETRY_S, _RETRY_S)
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, stop)
+    def again(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    def unraisable(u: Any, report: Callable[[Any], None] = sys.unraisablehook) -> None:
+        if u.exc_type is not KeyboardInterrupt:
+            report(u)
+
+    sys.unraisablehook = unraisable
+    signal.signal(signal.SIGALRM, again)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop)
 
 
 def stop_code() -> int:
-    """The exit code of a command stopped by a signal: 128 + its number."""
+    """The exit code of a command stopped by a signal: 128 + its number.  Call it where the
+    stop is caught: it ends the repeats of ``stop_on_signals``."""
+    signal.setitimer(signal.ITIMER_REAL, 0)
     return 128 + _stopped_by[0]
 
 

@@ -208,6 +208,40 @@ def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
     assert e.exit_code == 143 and "resume=runs/x" in str(e)
 
 
+STOP_IN_A_FINALIZER = """
+import os, signal, time
+from quadstep import _cli
+
+_cli.stop_on_signals()
+
+
+class Finalized:
+    def __del__(self):  # the signal's handler runs in here: Python ignores what it raises
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+
+
+try:
+    Finalized()
+    time.sleep(5)
+    print("slept through the stop")
+except KeyboardInterrupt:
+    print("stopped", _cli.stop_code())
+    time.sleep(1)  # the repeats have ended: nothing more is raised
+    print("quiet")
+"""
+
+
+def test_a_stop_that_lands_in_a_finalizer_is_raised_again():
+    """A SIGTERM whose KeyboardInterrupt Python swallows (raised in a ``__del__`` or a gc
+    callback, as jax's is during start-up) still stops the command, with 143."""
+    p = subprocess.run(
+        [sys.executable, "-c", STOP_IN_A_FINALIZER], capture_output=True, text=True, timeout=60
+    )
+    assert p.stdout.split("\n")[:2] == ["stopped 143", "quiet"], (p.stdout, p.stderr)
+    assert p.stderr == ""  # the swallowed one is not printed as a traceback
+
+
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
 
