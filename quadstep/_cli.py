@@ -9,6 +9,7 @@ Imports no jax (``--help`` stays fast, and the CPU device count can still be set
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from collections.abc import Callable, Mapping
@@ -150,7 +151,8 @@ def stop_on_signals() -> None:
         raise KeyboardInterrupt
 
     def again(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
+        if not isinstance(sys.exception(), KeyboardInterrupt):  # not while one is handled or unwinds
+            raise KeyboardInterrupt
 
     def unraisable(u: Any, report: Callable[[Any], None] = sys.unraisablehook) -> None:
         if u.exc_type is not KeyboardInterrupt:
@@ -167,6 +169,18 @@ def stop_code() -> int:
     stop is caught: it ends the repeats of ``stop_on_signals``."""
     signal.setitimer(signal.ITIMER_REAL, 0)
     return 128 + _stopped_by[0]
+
+
+def exit_process(code: int) -> NoReturn:
+    """End the command with ``code``.  A command stopped by a signal (code > 128) ends with
+    ``os._exit`` once its output is flushed: CPython remembers a KeyboardInterrupt raised
+    while some library ran code through ``PyRun_*`` (as start-up can) even after it was
+    caught, and would otherwise end the process with SIGINT instead of the code."""
+    if code > 128:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 def io_error(e: OSError, hint: str = "") -> int:
@@ -207,6 +221,7 @@ __all__ = [
     "error",
     "io_error",
     "stop_code",
+    "exit_process",
     "stop_on_signals",
     "parser",
     "resolve_config",

@@ -128,4 +128,4 @@ if __name__ == "__main__":
     # the device count training ran with: the compilation cache then has the analysis
     # rollout that training's final evaluation compiled
     devices.configure_host_devices()
-    sys.exit(main())
+    _cli.exit_process(main())

@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"ga.strategy: elitist_ga, simple_ga, gesmr_ga, cma_es, ... (default {d.ga.strategy})",
     )
+    p.add_argument(
+        "--engine",
+        choices=["auto", "mjx", "native"],
+        default=None,
+        help="rollout.engine: what runs the episodes; native (mujoco.batch, NumPy controller) or "
+        f"mjx (the compiled MJX scan); auto: native on CPU, mjx on GPU (default {d.rollout.engine})",
+    )
     p.add_argument("--out", default=None, help="run directory (default: runs/seed<SEED>-<time>)")
     _cli.add_config_options(p)
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
@@ -121,6 +128,7 @@ def resolve_config(args: argparse.Namespace, base: Any = None) -> Any:
         "ga.population": args.population,
         "ga.generations": args.generations,
         "ga.strategy": args.strategy,
+        "rollout.engine": args.engine,
     }
     return _cli.resolve_config(args, base, flags)
 
@@ -221,4 +229,4 @@ sys.modules[__name__].__class__ = _TrainModule
 
 if __name__ == "__main__":
     devices.configure_host_devices()
-    sys.exit(main())
+    _cli.exit_process(main())
