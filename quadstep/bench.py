@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", dest="json_path", default=None, metavar="FILE", help="also write the results")
     _add_tuning_options(p)
     p.add_argument("--compile-probe", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--engine", default="mjx", help=argparse.SUPPRESS)  # the probe's engine
     return p
 
 
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.compile_probe:
         from quadstep.perf.timing import compile_probe
 
-        print(json.dumps(compile_probe(sys.stdin, args.cache_dir, args.devices or None)))
+        print(json.dumps(compile_probe(sys.stdin, args.cache_dir, args.devices or None, args.engine)))
         return 0
     from quadstep.perf import report, study, tuning
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -109,15 +109,27 @@ def flatten(params: ANNParams) -> jax.Array:
     return jnp.concatenate([p.reshape(lead + (-1,)) for p in params], axis=-1)
 
 
-def sigmoid(cfg: ANNConfig, s: jax.Array) -> jax.Array:
-    """Eq (6)."""
-    return jax.nn.sigmoid(s / cfg.temperature)
+def sigmoid(cfg: ANNConfig, s: Any, xp: Any = jnp) -> Any:
+    """Eq (6), elementwise."""
+    if xp is jnp:
+        return jax.nn.sigmoid(s / cfg.temperature)
+    return 0.5 + 0.5 * xp.tanh((0.5 / cfg.temperature) * s)  # the same function, no overflow
 
 
-def forward(cfg: ANNConfig, params: ANNParams, inputs: jax.Array) -> jax.Array:
-    """Outputs O (16,) in (0, 1) from the scaled inputs (7,)."""
-    hidden = sigmoid(cfg, inputs @ params.w1 + params.b1)
-    return sigmoid(cfg, hidden @ params.w2 + params.b2)
+def forward(cfg: ANNConfig, params: ANNParams, inputs: Any, xp: Any = jnp) -> Any:
+    """Outputs O (..., 16) in (0, 1) from the scaled inputs (..., 7).
+
+    One network: params as ``unflatten`` gives them.  A batch (the native engine):
+    inputs (P, K, 7) of P networks with w1 (P, 7, H), b1 (P, 1, H), w2 (P, H, 16),
+    b2 (P, 1, 16), each network run on its K inputs (``batched``)."""
+    hidden = sigmoid(cfg, inputs @ params.w1 + params.b1, xp)
+    return sigmoid(cfg, hidden @ params.w2 + params.b2, xp)
+
+
+def batched(cfg: ANNConfig, genomes: Any) -> ANNParams:
+    """P networks (P, n_genes) laid out for ``forward`` on (P, K, 7) inputs."""
+    p = unflatten(cfg, genomes)
+    return p._replace(b1=p.b1[:, None, :], b2=p.b2[:, None, :])
 
 
 def cpg_params(outputs: jax.Array) -> tuple[jax.Array, jax.Array]:

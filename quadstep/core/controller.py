@@ -15,7 +15,8 @@ T = 0.2 sigmoid responds to small weights (scales in ``ann.ANNConfig``):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,32 +42,31 @@ class Observation(NamedTuple):
     heading: jax.Array
 
 
-def observe(world: World, sensordata: jax.Array) -> Observation:
+def observe(world: World, sensordata: Any) -> Observation:
+    """The sensors of one episode (nsensordata,) or of a batch (..., nsensordata)."""
     s = world.sensor
-    j1 = jnp.concatenate([sensordata[s[name]] for name in C.J1_NAMES])
     return Observation(
-        goal_local=sensordata[s[C.SENSOR_GOAL]],
-        step_dx=sensordata[s[C.SENSOR_STEP]][0],
-        j1=j1,
-        up_z=sensordata[s[C.SENSOR_UP]][2],
-        pos=sensordata[s[C.SENSOR_POS]],
-        heading=sensordata[s[C.SENSOR_HEADING]],
+        goal_local=sensordata[..., s[C.SENSOR_GOAL]],
+        step_dx=sensordata[..., s[C.SENSOR_STEP]][..., 0],
+        j1=sensordata[..., world.j1_sensors],
+        up_z=sensordata[..., s[C.SENSOR_UP]][..., 2],
+        pos=sensordata[..., s[C.SENSOR_POS]],
+        heading=sensordata[..., s[C.SENSOR_HEADING]],
     )
 
 
-def ann_inputs(world: World, cfg: ann.ANNConfig, obs: Observation) -> jax.Array:
-    """The 7 scaled ANN inputs (see the module docstring), (7,)."""
+def ann_inputs(world: World, cfg: ann.ANNConfig, obs: Observation, xp: Any = jnp) -> Any:
+    """The 7 scaled ANN inputs (see the module docstring), (..., 7)."""
     d0 = world.start_distance
-    goal_xy = obs.goal_local[:2]
-    angle = jnp.arctan2(goal_xy[1], goal_xy[0])
-    return jnp.concatenate(
-        [
-            jnp.clip(jnp.linalg.norm(goal_xy) / d0, 0.0, 1.0)[None],
-            jnp.clip(angle / jnp.deg2rad(cfg.angle_scale_deg), -1.0, 1.0)[None],
-            jnp.clip(-obs.step_dx / cfg.step_scale, -1.0, 1.0)[None],
-            obs.j1 / jnp.asarray(world.j1_limit, obs.j1.dtype),
-        ]
-    )
+    goal_xy = obs.goal_local[..., :2]
+    angle = xp.arctan2(goal_xy[..., 1], goal_xy[..., 0])
+    scalars = [
+        xp.clip(xp.linalg.norm(goal_xy, axis=-1) / d0, 0.0, 1.0),
+        xp.clip(angle / math.radians(cfg.angle_scale_deg), -1.0, 1.0),
+        xp.clip(-obs.step_dx / cfg.step_scale, -1.0, 1.0),
+    ]
+    j1 = obs.j1 / xp.asarray(world.j1_limit, obs.j1.dtype)
+    return xp.concatenate([xp.stack(scalars, axis=-1), j1], axis=-1)
 
 
 def step(
@@ -76,16 +76,17 @@ def step(
     params: ann.ANNParams,
     cpg_state: cpg.CPGState,
     obs: Observation,
-) -> tuple[cpg.CPGState, jax.Array, jax.Array]:
-    """One control step.
+    xp: Any = jnp,
+) -> tuple[cpg.CPGState, Any, Any]:
+    """One control step, of one episode or (``ann.forward``'s layout) of a batch.
 
     Returns:
-      new CPG state; ctrl (12,), target angles (rad) clipped to the actuator
-      ranges; and the ANN outputs (16,) for analysis.
+      new CPG state; ctrl (..., 12), target angles (rad) clipped to the actuator
+      ranges; and the ANN outputs (..., 16) for analysis.
     """
-    out = ann.forward(ann_cfg, params, ann_inputs(world, ann_cfg, obs))
+    out = ann.forward(ann_cfg, params, ann_inputs(world, ann_cfg, obs, xp), xp)
     feed, b = ann.cpg_params(out)
-    cpg_state = cpg.step(cpg_cfg, cpg_state, feed, b, world.cfg.timestep)
-    lo, hi = world.model.actuator_ctrlrange.T
-    ctrl = jnp.clip(cpg.targets(cpg_cfg, cpg_state), lo, hi)
+    cpg_state = cpg.step(cpg_cfg, cpg_state, feed, b, world.cfg.timestep, xp)
+    lo, hi = world.model.actuator_ctrlrange.T.astype(out.dtype)
+    ctrl = xp.clip(cpg.targets(cpg_cfg, cpg_state, xp), lo, hi)
     return cpg_state, ctrl, out

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -147,55 +147,57 @@ def init(key: jax.Array, scale: float = 0.5) -> CPGState:
     return CPGState(x=x, v=jnp.zeros((N_CPG, 2)))
 
 
-def output(state: CPGState) -> jax.Array:
-    """Eq (3): y = max(0, x), (8, 2)."""
-    return jnp.maximum(state.x, 0.0)
+def output(state: CPGState, xp: Any = jnp) -> Any:
+    """Eq (3): y = max(0, x), (..., 8, 2)."""
+    return xp.maximum(state.x, 0.0)
 
 
 def step(
     cfg: CPGConfig,
     state: CPGState,
-    feed: jax.Array,
-    b: jax.Array,
+    feed: Any,
+    b: Any,
     dt: float,
+    xp: Any = jnp,
 ) -> CPGState:
     """Advance the network by dt seconds (eqs 1-3, explicit Euler).
 
+    Every array may carry leading batch axes (...), the same on all of them.
+
     Args:
       cfg: the network constants.
-      state: current state, x and v (8, 2).
-      feed: Feed_i, (8,), into neuron 1 of CPG i, and into neuron 2 with the
+      state: current state, x and v (..., 8, 2).
+      feed: Feed_i, (..., 8), into neuron 1 of CPG i, and into neuron 2 with the
         sign ``feed_signs`` gives.
-      b: self-inhibition b_i, (8,).
+      b: self-inhibition b_i, (..., 8).
       dt: control period (s), split into cfg.substeps Euler steps.
+      xp: the array module, ``jax.numpy`` or ``numpy`` (the native engine).
 
     Returns:
       The new state.
     """
-    w = jnp.asarray(coupling_matrix(cfg), dtype=state.x.dtype)
+    dtype = state.x.dtype
+    w = xp.asarray(coupling_matrix(cfg), dtype=dtype)
     h = dt / cfg.substeps
-    sign2 = jnp.asarray(feed_signs(cfg), dtype=state.x.dtype)
-    feed2 = jnp.stack([feed, sign2 * feed], axis=1)  # (8, 2): Feed_1i, Feed_2i
-
-    def euler(s: CPGState, _):
-        y = jnp.maximum(s.x, 0.0)
-        y_other = y[:, ::-1]
-        drive = -cfg.a * y_other - b[:, None] * s.v + cfg.u + feed2 + w @ y
-        x = s.x + (h / cfg.tau) * (drive - s.x)
-        v = s.v + (h / cfg.tau_prime) * (y - s.v)
-        return CPGState(x, v), None
-
-    state, _ = jax.lax.scan(euler, state, None, length=cfg.substeps)
-    return state
+    sign2 = xp.asarray(feed_signs(cfg), dtype=dtype)
+    feed2 = xp.stack([feed, sign2 * feed], axis=-1)  # (..., 8, 2): Feed_1i, Feed_2i
+    drive0 = cfg.u + feed2
+    b2 = xp.stack([b, b], axis=-1)  # (..., 8, 2): a contiguous b per neuron
+    x, v = state.x, state.v
+    for _ in range(cfg.substeps):  # unrolled: substeps is small (2 by default)
+        y = xp.maximum(x, 0.0)
+        drive = drive0 + w @ y - cfg.a * y[..., ::-1] - b2 * v
+        x, v = x + (h / cfg.tau) * (drive - x), v + (h / cfg.tau_prime) * (y - v)
+    return CPGState(x, v)
 
 
-def targets(cfg: CPGConfig, state: CPGState) -> jax.Array:
-    """Eqs (4)-(5): joint target angles (rad), (12,) in actuator order.
+def targets(cfg: CPGConfig, state: CPGState, xp: Any = jnp) -> Any:
+    """Eqs (4)-(5): joint target angles (rad), (..., 12) in actuator order.
 
     Actuator order is leg-major (FL j1 j2 j3, FR j1 j2 j3, ...), as in the MJCF.
     """
-    y = output(state)
-    diff = y[:, 0] - y[:, 1]
-    swing = jnp.deg2rad(cfg.amp_j1_deg) * diff[:4]
-    lift = jnp.deg2rad(cfg.amp_j23_deg) * diff[4:]
-    return jnp.stack([swing, lift, lift], axis=1).reshape(12)
+    y = output(state, xp)
+    diff = y[..., 0] - y[..., 1]
+    swing = math.radians(cfg.amp_j1_deg) * diff[..., :4]
+    lift = math.radians(cfg.amp_j23_deg) * diff[..., 4:]
+    return xp.stack([swing, lift, lift], axis=-1).reshape(diff.shape[:-1] + (12,))

@@ -311,19 +311,29 @@ def run_starts(
 class Evolver:
     """Builds the jitted pieces of a run for one world and config.
 
+    engine: "mjx" or "native" (``rollout.resolve_engine``); "native" takes no sharding.
     ``init()`` makes generation 0's state; ``block(mx, state, n_total)`` runs
     ``ga.generations_per_call`` generations (those at or past n_total are
     skipped, so the last block needs no second compilation) and returns the
     state and stacked GenMetrics.
     """
 
-    def __init__(self, world: World, cfg: Config, seed: int, sharding: Any = None, replicated: Any = None):
+    def __init__(
+        self, world: World, cfg: Config, seed: int, sharding: Any = None, replicated: Any = None,
+        engine: str = "mjx",
+    ):  # fmt: skip
         self.world, self.cfg = world, cfg
         self.replicated = replicated
         self.keys = run_keys(seed)
         self.strategy, self.params = make_strategy(cfg.ga, cfg.ann.n_genes)
         self.population_based = isinstance(self.strategy, PopulationBasedAlgorithm)
-        self.evaluate = rollout.make_evaluate(world, cfg, sharding)
+        self.engine = rollout.resolve_engine(engine)
+        if self.engine == "native":  # the episodes on mujoco.batch, every core; the GA stays jitted
+            from quadstep.core import native_rollout
+
+            self.evaluate = native_rollout.make_evaluate(world, cfg)
+        else:
+            self.evaluate = rollout.make_evaluate(world, cfg, sharding)
         self.block = jax.jit(self._block)
 
     def init(self) -> EvolveState:

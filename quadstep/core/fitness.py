@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
-import jax
 import jax.numpy as jnp
 
 
@@ -72,7 +72,7 @@ class FitnessConfig:
         return math.cos(math.radians(self.tilt_limit_deg))
 
 
-def step_reward(cfg: FitnessConfig, distance: jax.Array, cos_angle: jax.Array) -> jax.Array:
+def step_reward(cfg: FitnessConfig, distance: Any, cos_angle: Any, xp: Any = jnp) -> Any:
     """Eq (9)'s summand: 1 / max(D/unit - cos A, min_denominator).
 
     Args:
@@ -80,14 +80,14 @@ def step_reward(cfg: FitnessConfig, distance: jax.Array, cos_angle: jax.Array) -
       cos_angle: cos A, same shape.
     """
     denom = distance / cfg.distance_unit - cos_angle
-    return 1.0 / jnp.maximum(denom, cfg.min_denominator)
+    return 1.0 / xp.maximum(denom, cfg.min_denominator)
 
 
-def heading_cos(heading_xy: jax.Array, to_goal_xy: jax.Array) -> jax.Array:
+def heading_cos(heading_xy: Any, to_goal_xy: Any, xp: Any = jnp) -> Any:
     """cos of the angle between heading and goal direction, (...,2) -> (...).
 
     A zero vector (torso exactly on the goal, or heading straight up) gives 1:
     there is no direction to miss."""
-    num = jnp.sum(heading_xy * to_goal_xy, axis=-1)
-    den = jnp.linalg.norm(heading_xy, axis=-1) * jnp.linalg.norm(to_goal_xy, axis=-1)
-    return jnp.where(den > 1e-9, num / jnp.where(den > 1e-9, den, 1.0), 1.0)
+    num = xp.sum(heading_xy * to_goal_xy, axis=-1)
+    den = xp.linalg.norm(heading_xy, axis=-1) * xp.linalg.norm(to_goal_xy, axis=-1)
+    return xp.where(den > 1e-9, num / xp.where(den > 1e-9, den, 1.0), 1.0)

@@ -46,6 +46,10 @@ class RolloutConfig:
       worth its worst start, so evolution is paid for gaits that work from every
       start (with "mean", one lucky start carries three failures; seed 0's
       champion then succeeded from 23 of 32 held-out starts, with "min" 32 of 32).
+    engine: what runs a generation's episodes (``ENGINES``): "mjx" (the compiled
+      MJX scan, the engine on accelerators), "native" (``mujoco.batch`` with the
+      controller in NumPy, ``quadstep.core.native_rollout``: the faster one on CPU)
+      or "auto" (native on a CPU, mjx on a GPU or TPU).
     """
 
     episode_seconds: float = 15.0
@@ -55,8 +59,11 @@ class RolloutConfig:
     pos_noise: float = 0.02
     joint_noise_deg: float = 2.0
     aggregate: str = "min"
+    engine: str = "auto"
 
     def check(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"rollout.engine={self.engine!r}: choose one of {', '.join(ENGINES)}")
         for name in ("episode_seconds", "cpg_init_scale", "yaw_noise_deg", "pos_noise", "joint_noise_deg"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"rollout.{name}={getattr(self, name)} must be a finite number")
@@ -72,6 +79,18 @@ class RolloutConfig:
                 f"rollout.aggregate={self.aggregate!r}: choose 'mean', 'min' or 'qNN', the NN-th "
                 "percentile, NN an integer from 0 to 100 (e.g. 'q25')"
             )
+
+
+ENGINES = ("auto", "mjx", "native")
+"""Values of ``rollout.engine``."""
+
+
+def resolve_engine(engine: str) -> str:
+    """The engine "auto" stands for on this process's JAX backend: "native" on a CPU
+    (where ``python -m quadstep.bench`` measures it faster), "mjx" elsewhere."""
+    if engine != "auto":
+        return engine
+    return "native" if jax.default_backend() == "cpu" else "mjx"
 
 
 def n_steps(cfg: Config) -> int:
@@ -263,8 +282,9 @@ def sane(qpos: Any, qvel: Any, xp: Any = jnp) -> Any:
 class EpisodeRules:
     """The episode's rules as pure functions of what the physics reports.
 
-    Built once per world and config; the methods are pure JAX functions of one
-    episode (vmap them for a batch).  Both engines call them in the same order
+    Built once per world and config (and array module ``xp``); the methods are
+    pure functions of one episode (vmap them for a batch) or, with leading batch
+    axes on every array, of a batch (the native engine, ``xp=numpy``).  Both engines call them in the same order
     each control step i, on the state the physics reports *before* step i is
     integrated (sensors, sites and contacts one substep behind the state, as
     ``mj_step`` and ``mjx.step`` leave them):
@@ -282,13 +302,14 @@ class EpisodeRules:
     run to the end of the episode, the goal's arrival only noted (``reached``).
     """
 
-    def __init__(self, world: World, cfg: Config):
+    def __init__(self, world: World, cfg: Config, xp: Any = jnp):
+        self.xp = xp
         self.fcfg = cfg.fitness
-        self.feet = jnp.asarray(world.foot_geoms)
+        self.feet = xp.asarray(world.foot_geoms)
         self.floor = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0])
         self.step = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.STEP_GEOM])[0])
         self.foot_sites = world.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)
-        self.goal_xy = jnp.asarray(world.goal[:2])
+        self.goal_xy = xp.asarray(world.goal[:2], xp.float32)
         self.step_x = world.cfg.step_x
         self.foot_r = float(world.model.geom_size[world.foot_geoms[0], 0])
         self.step_top = world.step_height
@@ -296,19 +317,20 @@ class EpisodeRules:
         self.radius = world.cfg.goal_radius
         self.start_distance = world.start_distance
 
-    def init(self, dtype: Any) -> Episode:
-        """The bookkeeping of an episode before its first step (fitness in ``dtype``)."""
-        zero = jnp.zeros((), dtype)
+    def init(self, dtype: Any, shape: tuple[int, ...] = ()) -> Episode:
+        """The bookkeeping of an episode (or of a batch of ``shape``) before its first
+        step (fitness and distances in ``dtype``)."""
+        xp = self.xp
         return Episode(
-            fitness=zero,
-            alive=jnp.array(True),
-            reached=jnp.array(False),
-            unstable=jnp.array(False),
-            last_distance=jnp.asarray(self.start_distance, dtype),
-            min_distance=jnp.asarray(self.start_distance, dtype),
-            crossed=jnp.zeros(4, bool),
-            steps_to_goal=jnp.array(-1, jnp.int32),
-            foot_on_step=jnp.full(4, -1, jnp.int32),
+            fitness=xp.zeros(shape, dtype),
+            alive=xp.ones(shape, bool),
+            reached=xp.zeros(shape, bool),
+            unstable=xp.zeros(shape, bool),
+            last_distance=xp.full(shape, self.start_distance, dtype),
+            min_distance=xp.full(shape, self.start_distance, dtype),
+            crossed=xp.zeros(shape + (4,), bool),
+            steps_to_goal=xp.full(shape, -1, xp.int32),
+            foot_on_step=xp.full(shape + (4,), -1, xp.int32),
         )
 
     def contacts(
@@ -351,10 +373,10 @@ class EpisodeRules:
           (new bookkeeping, reward r of eq 9 for this step, active: the episode
           was still running at this state).
         """
-        fcfg = self.fcfg
-        to_goal = self.goal_xy - obs.pos[:2]
-        dist = jnp.linalg.norm(to_goal)
-        cos_a = fitness.heading_cos(obs.heading[:2], to_goal)
+        fcfg, xp = self.fcfg, self.xp
+        to_goal = self.goal_xy - obs.pos[..., :2]
+        dist = xp.linalg.norm(to_goal, axis=-1)
+        cos_a = fitness.heading_cos(obs.heading[..., :2], to_goal, xp)
 
         # Is the episode still running at this state?  (ep.unstable: the physics
         # blew up at an earlier step and has been frozen since.)  With at_goal="end"
@@ -363,28 +385,28 @@ class EpisodeRules:
         ended = self._ended(ep)
         upright = obs.up_z >= fcfg.min_up_z
         running = ep.alive & ~ended
-        alive = jnp.where(ended, ep.alive, ep.alive & ~ep.unstable & upright)
+        alive = xp.where(ended, ep.alive, ep.alive & ~ep.unstable & upright)
         active = running & alive
         reached_now = active & (dist < self.radius) & ~ep.reached
         reached = ep.reached | reached_now
-        r = jnp.where(active, fitness.step_reward(fcfg, dist, cos_a), 0.0)
+        r = xp.where(active, fitness.step_reward(fcfg, dist, cos_a, xp), 0.0)
         if self.end_at_goal:
             # alive is True from the arrival on: every remaining step earns the cap
-            r = jnp.where(reached & alive, fcfg.cap, r)
+            r = xp.where(reached & alive, fcfg.cap, r)
 
         # Feet: beyond the step face; first touch of the step's top.
-        crossed = ep.crossed | (active & (foot_xyz[:, 0] > self.step_x + self.foot_r))
-        first_top = (ep.foot_on_step < 0) & foot_step_top & active
+        crossed = ep.crossed | (active[..., None] & (foot_xyz[..., 0] > self.step_x + self.foot_r))
+        first_top = (ep.foot_on_step < 0) & foot_step_top & active[..., None]
         new = Episode(
             fitness=ep.fitness + r,
             alive=alive,
             reached=reached,
             unstable=ep.unstable,
-            last_distance=jnp.where(active, dist, ep.last_distance),
-            min_distance=jnp.where(active, jnp.minimum(ep.min_distance, dist), ep.min_distance),
+            last_distance=xp.where(active, dist, ep.last_distance),
+            min_distance=xp.where(active, xp.minimum(ep.min_distance, dist), ep.min_distance),
             crossed=crossed,
-            steps_to_goal=jnp.where(reached_now, i, ep.steps_to_goal),
-            foot_on_step=jnp.where(first_top, i, ep.foot_on_step),
+            steps_to_goal=xp.where(reached_now, i, ep.steps_to_goal),
+            foot_on_step=xp.where(first_top, i, ep.foot_on_step),
         )
         return new, r, active
 
@@ -402,9 +424,11 @@ class EpisodeRules:
         return ep._replace(unstable=ep.unstable | (blew_up & ~self._ended(ep)))
 
     def summary(self, ep: Episode) -> Summary:
-        crossed_all = ep.crossed.all()
+        """The episode's (or a batch's) outcome from its final bookkeeping."""
+        xp = self.xp
+        crossed_all = ep.crossed.all(axis=-1)
         return Summary(
-            fitness=jnp.where(ep.unstable, 0.0, ep.fitness),
+            fitness=xp.where(ep.unstable, 0.0, ep.fitness),
             final_distance=ep.last_distance,
             min_distance=ep.min_distance,
             reached=ep.reached,
@@ -412,7 +436,7 @@ class EpisodeRules:
             unstable=ep.unstable,
             crossed=crossed_all,
             steps_to_goal=ep.steps_to_goal,
-            steps_to_cross=jnp.where(crossed_all, jnp.max(ep.foot_on_step), -1),
+            steps_to_cross=xp.where(crossed_all, ep.foot_on_step.max(axis=-1), -1),
             foot_on_step=ep.foot_on_step,
         )
 

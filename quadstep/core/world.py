@@ -10,6 +10,7 @@ quarter of leg B" holds whatever leg the MJCF describes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from collections.abc import Sequence
@@ -66,6 +67,11 @@ class WorldConfig:
     joint_limits: bool = True
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class World:
     """A compiled world and what the controller and analysis need to read it.
@@ -98,11 +104,18 @@ class World:
         """MuJoCo ids (n,) of the named objects of a type (-1 where a name is unknown)."""
         return np.array([mujoco.mj_name2id(self.model, objtype, n) for n in names])
 
-    @property
+    @functools.cached_property
     def j1_limit(self) -> np.ndarray:
-        """Upper range limit of each leg's joint 1 (rad), (4,)."""
+        """Upper range limit of each leg's joint 1 (rad), (4,), read-only."""
         jid = self.ids(mujoco.mjtObj.mjOBJ_JOINT, C.J1_NAMES)
-        return self.model.jnt_range[jid, 1].copy()
+        return _read_only(self.model.jnt_range[jid, 1].copy())
+
+    @functools.cached_property
+    def j1_sensors(self) -> np.ndarray:
+        """Indices (4,) into sensordata of each leg's joint-1 angle, read-only."""
+        return _read_only(
+            np.concatenate([np.arange(self.sensor[n].start, self.sensor[n].stop) for n in C.J1_NAMES])
+        )
 
     @property
     def foot_geoms(self) -> np.ndarray:

@@ -73,11 +73,11 @@ def warm_start_line(mj: dict[str, Any], probe: dict[str, Any]) -> str:
     )
 
 
-def native_split_line(nt: dict[str, Any]) -> str:
-    """Where native's time goes: controller call, physics, host copies (s per generation)."""
+def native_split_line(nt: dict[str, Any], controller: str) -> str:
+    """Where a native row's time goes: the controller, physics, the rest (s per generation)."""
     return (
-        f"  native split: controller call {nt['controller_s']:.2f} s, physics {nt['physics_s']:.2f} s, "
-        f"host copies {nt['host_s']:.2f} s"
+        f"  native split: {controller} {nt['controller_s']:.2f} s, physics {nt['physics_s']:.2f} s, "
+        f"the rest {nt['host_s']:.2f} s"
     )
 
 
@@ -89,10 +89,10 @@ def ratio_line(res: dict[str, Any]) -> str:
     )
 
 
-def ceiling_line(res: dict[str, Any]) -> str:
-    """Training's throughput (the MJX generation) over the native open-loop ceiling, and the warm start."""
+def ceiling_line(res: dict[str, Any], engine: str) -> str:
+    """The default engine's training throughput over the native open-loop ceiling, and its warm start."""
     return (
-        f"training (MJX) / native open-loop ceiling: {res['train_over_open_loop']:.2f}x; "
+        f"training (default engine: {engine}) / native open-loop ceiling: {res['train_over_open_loop']:.2f}x; "
         f"warm start {res['warm_start_s']:.1f} s"
     )
 

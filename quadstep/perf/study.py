@@ -10,13 +10,21 @@
   assignment gives the compiled generation (arguments + outputs + temporaries:
   on CPU this is the peak the generation allocates; on a GPU also the device's
   own peak counter).
-* **native**: ``quadstep.core.native.Native``: the same MJCF and settings on
-  native MuJoCo (float64, ``mujoco.batch.Batch`` on every core), closed loop
-  from Python with the same jitted controller and episode rules, one batch call
-  per control step.  What a CPU user would write instead.  Its time is split
-  into the controller call, the physics call and the host's copies.
+* **native**: the native training step (``evolve.Evolver`` with
+  ``engine="native"``, ``quadstep.core.native_rollout``): the same MJCF and
+  settings on native MuJoCo (float64, ``mujoco.batch.Batch`` on every core),
+  closed loop with the same controller and episode rules in NumPy over the
+  whole batch, no JAX call inside the episode.  The strongest peer a CPU user
+  could write, and the engine ``rollout.engine="auto"`` trains with on CPU.  Its
+  time is split into the NumPy controller and rules, the physics and the rest.
+* **native, JAX controller per step** (``quadstep.core.native.Native``): the
+  weaker peer, the jitted JAX controller (and MJX collision for the contacts)
+  called once per control step; the judge's native engine.
 * **profile**: the physics alone (no controller, constant targets) in both
-  engines, to show where each one's time goes.
+  engines, to show where each one's time goes.  The native one-call row (the
+  whole episode in one ``Batch.step``) is the open-loop ceiling: what this
+  machine can do for this model; ``train_over_open_loop`` is the default
+  engine's training step over it.
 * **scaling**: rows over population (short episodes) and over episode length
   (memory must not grow with it).
 
@@ -35,7 +43,15 @@ from typing import TYPE_CHECKING, Any
 
 from quadstep import devices
 from quadstep.perf import report
-from quadstep.perf.timing import machine, measure, prepare_mjx, prepare_native, prepare_physics, warm_start
+from quadstep.perf.timing import (
+    NATIVE_JAX,
+    machine,
+    measure,
+    prepare_generation,
+    prepare_native_jax,
+    prepare_physics,
+    warm_start,
+)
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
@@ -104,26 +120,37 @@ def _nthread(s: BenchSettings) -> int:
 
 
 def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict[str, Any]:
-    """The main rows (MJX, native, physics only) and the warm start, logged; main and the ratios."""
+    """The main rows (the MJX and native training steps, the native peer with a JAX
+    controller, physics only), the warm starts, logged; main, the ratios, default_engine."""
     from quadstep.core import config as config_mod
+    from quadstep.core import rollout
 
-    items = [prepare_mjx(world, s.cfg, s.n_devices)]
+    default = rollout.resolve_engine("auto")
+    items = [prepare_generation(world, s.cfg, s.n_devices, "mjx")]
     if s.native:
-        items.append(prepare_native(world, s.cfg, _nthread(s)))
+        items.append(prepare_generation(world, s.cfg, s.n_devices, "native"))
+        items.append(prepare_native_jax(world, s.cfg, _nthread(s)))
     if s.profile:
         items.extend(prepare_physics(world, s.cfg, s.n_devices, _nthread(s)))
     rows = measure(items, s.repeats)
     by = {r["engine"]: r for r in rows}
-    mj = by["mjx"]
-    log(report.row_line(f"MJX, {mj['devices']} device(s)", mj))
-    # a fresh process, so that the cache (not this process's memory) is what makes it warm
-    mj["warm_start"] = warm_start(config_mod.to_dict(s.cfg), cache_dir, mj["devices"])
-    log(report.warm_start_line(mj, mj["warm_start"]))
-    res: dict[str, Any] = {}
+    res: dict[str, Any] = {"default_engine": default}
+    for engine in ("mjx", "native"):
+        if engine not in by:
+            continue
+        r = by[engine]
+        label = f"MJX, {r['devices']} device(s)" if engine == "mjx" else f"native, {r['threads']} threads"
+        log(report.row_line(label, r))
+        if engine == "native":
+            log(report.native_split_line(r, "NumPy controller and rules"))
+        # a fresh process, so that the cache (not this process's memory) is what makes it warm
+        r["warm_start"] = warm_start(config_mod.to_dict(s.cfg), cache_dir, r["devices"], engine)
+        log(report.warm_start_line(r, r["warm_start"]))
+    if NATIVE_JAX in by:
+        log(report.row_line(NATIVE_JAX, by[NATIVE_JAX]))
+        log(report.native_split_line(by[NATIVE_JAX], "JAX controller call"))
     if "native" in by:
-        nt = by["native"]
-        log(report.row_line(f"native MuJoCo, {nt['threads']} threads", nt))
-        log(report.native_split_line(nt))
+        mj, nt = by["mjx"], by["native"]
         res["mjx_over_native"] = mj["env_steps_per_s"] / nt["env_steps_per_s"]
         res["mjx_over_native_cpu"] = mj["env_steps_per_cpu_s"] / nt["env_steps_per_cpu_s"]
     for r in rows:
@@ -131,11 +158,12 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
             log(report.row_line(r["engine"], r))
     if "native" in by:
         log(report.ratio_line(res))
-    res["warm_start_s"] = mj["warm_start"]["total_s"]
+    trains = by.get(default, by["mjx"])
+    res["warm_start_s"] = trains["warm_start"].get("total_s")
     ceiling = by.get(OPEN_LOOP_CEILING)
     if ceiling is not None:
-        res["train_over_open_loop"] = mj["env_steps_per_s"] / ceiling["env_steps_per_s"]
-        log(report.ceiling_line(res))
+        res["train_over_open_loop"] = trains["env_steps_per_s"] / ceiling["env_steps_per_s"]
+        log(report.ceiling_line(res, trains["engine"]))
     res["main"] = rows
     return res
 
@@ -174,9 +202,9 @@ def _scaling(world: World, s: BenchSettings, log: Log) -> list[dict[str, Any]]:
 
 def _scaling_row(world: World, cfg: Config, key: str, value: float, s: BenchSettings, log: Log) -> list[dict]:
     """MJX (and native) timed for one scaling point; each row tagged ``key: value``."""
-    items = [prepare_mjx(world, cfg, s.n_devices)]
+    items = [prepare_generation(world, cfg, s.n_devices, "mjx")]
     if s.native:
-        items.append(prepare_native(world, cfg, _nthread(s)))
+        items.append(prepare_generation(world, cfg, s.n_devices, "native"))
     rows = measure(items, s.repeats)
     for r in rows:
         r[key] = value

@@ -93,20 +93,22 @@ def _device_peak() -> int | None:
     return None if not stats else int(stats.get("peak_bytes_in_use", 0)) or None
 
 
-class MJXGeneration:
-    """The training step for one config: compiled, its state, and a timed call.
+class Generation:
+    """The training step for one config and engine: compiled, its state, and a timed call.
 
+    engine: "mjx" (the compiled MJX scan, sharded over n_devices) or "native"
+    (``native_rollout``: mujoco.batch on every core, one JAX device for the GA).
     Attributes: n_devices (the batch is split over them), trace_s and compile_s
-    (seconds to lower and to compile the step), memory (``_mem_bytes``).
+    (seconds to lower and to compile the step), memory (``_mem_bytes``), evolver.
     """
 
-    def __init__(self, world: World, cfg: Config, n_devices: int | None):
+    def __init__(self, world: World, cfg: Config, n_devices: int | None, engine: str = "mjx"):
         import jax
 
         from quadstep._mjx import mjx
         from quadstep.core import evolve
 
-        batch, rep = devices.batch_shardings(n_devices)
+        batch, rep = devices.batch_shardings(1 if engine == "native" else n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
         episodes = cfg.ga.population * cfg.rollout.n_starts
         if episodes % self.n_devices:
@@ -117,7 +119,7 @@ class MJXGeneration:
         put = (lambda x: jax.device_put(x, rep)) if rep is not None else (lambda x: x)
         t0 = time.perf_counter()
         self.mx = put(mjx.put_model(world.model))
-        self.evolver = evolve.Evolver(world, cfg, 0, sharding=batch, replicated=rep)
+        self.evolver = evolve.Evolver(world, cfg, 0, sharding=batch, replicated=rep, engine=engine)
         self.state = put(self.evolver.init())
         self.total = np.int32(2**30)
         lowered = self.evolver.block.lower(self.mx, self.state, self.total)
@@ -180,23 +182,27 @@ def measure(items: list[Timed], repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
-def prepare_mjx(world: World, cfg: Config, n_devices: int | None) -> Timed:
-    """The MJX training step (one generation per call), compiled; info has its
-    devices, trace and compile s and memory bytes."""
+def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine: str = "mjx") -> Timed:
+    """The training step of an engine (one generation per call: ask, the episodes, tell),
+    compiled; info has its devices, trace and compile s and memory bytes.  The native
+    engine's calls also report their split, s: controller_s (NumPy), physics_s, host_s."""
     from quadstep.core import rollout
 
-    gen = MJXGeneration(world, cfg, n_devices)
+    gen = Generation(world, cfg, n_devices, engine)
+    native = getattr(gen.evolver.evaluate, "engine", None)
 
     def call():
         gen()
-        return {}
+        return {f"{k}_s": v for k, v in native.timing.items()} if native else {}
 
     info = {"devices": gen.n_devices, "trace_s": gen.trace_s, "compile_s": gen.compile_s, **gen.memory}
+    if native:
+        info["threads"] = native.batch.nthread
     peak = _device_peak()
-    if peak:
+    if peak and engine == "mjx":
         info["device_peak_bytes"] = peak
     steps = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
-    return Timed("mjx", call, steps, info)
+    return Timed(engine, call, steps, info)
 
 
 def _population(world: World, cfg: Config) -> tuple[Any, Any]:
@@ -214,9 +220,10 @@ def _population(world: World, cfg: Config) -> tuple[Any, Any]:
     return rollout.pair_up(genomes, starts)
 
 
-def prepare_native(world: World, cfg: Config, nthread: int) -> Timed:
-    """The same generation on native MuJoCo (``native.Native``); each call's
-    extras are its split, s: controller_s, physics_s, host_s."""
+def prepare_native_jax(world: World, cfg: Config, nthread: int) -> Timed:
+    """The same episodes on native MuJoCo with the jitted JAX controller called once per
+    step (``native.Native``, the judge's engine; the weaker peer); each call's extras are
+    its split, s: controller_s, physics_s, host_s."""
     from quadstep.core import native, rollout
 
     flat_g, flat_s = _population(world, cfg)
@@ -227,7 +234,11 @@ def prepare_native(world: World, cfg: Config, nthread: int) -> Timed:
         return {f"{k}_s": v for k, v in nat.timing.items()}
 
     steps = len(flat_g) * rollout.n_steps(cfg)
-    return Timed("native", call, steps, {"threads": nat.batch.nthread})
+    return Timed(NATIVE_JAX, call, steps, {"threads": nat.batch.nthread})
+
+
+NATIVE_JAX = "native, JAX controller per step"
+"""The row of ``prepare_native_jax``."""
 
 
 def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: int) -> list[Timed]:
@@ -286,13 +297,16 @@ def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: i
     ]
 
 
-def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int) -> dict[str, Any]:
+def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int, engine: str = "mjx") -> dict[str, Any]:
     """Time a fresh process that compiles the same training step from the persistent cache.
 
     Returns the probe's figures (``compile_probe``, s) plus process_wall_s, or
     {"error": its last line of stderr}.
     """
-    cmd = [sys.executable, *PROBE_COMMAND, "--cache-dir", cache_dir, "--devices", str(n_devices)]
+    cmd = [
+        sys.executable, *PROBE_COMMAND, "--cache-dir", cache_dir, "--devices", str(n_devices),
+        "--engine", engine,
+    ]  # fmt: skip
     t = time.perf_counter()
     r = subprocess.run(
         cmd, input=json.dumps(cfg_dict), capture_output=True, text=True, timeout=600, check=False
@@ -305,11 +319,15 @@ def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int) -> dict[str, Any]
     return out
 
 
-def compile_probe(source: TextIO, cache_dir: str | None, n_devices: int | None) -> dict[str, float]:
-    """The warm-start probe's work: read a config as JSON from ``source``, compile its training step.
+def compile_probe(
+    source: TextIO, cache_dir: str | None, n_devices: int | None, engine: str = "mjx"
+) -> dict[str, float]:
+    """The warm-start probe's work: read a config as JSON from ``source``, compile its
+    training step for ``engine`` (native: also build its batch).
 
-    Returns import_s, trace_s, compile_s and total_s (s); the clock starts
-    before the heavy imports, so a fresh process's import cost is in import_s.
+    Returns import_s, trace_s, compile_s and total_s (s): the clock starts before the
+    heavy imports, so a fresh process's import cost is in import_s; total_s ends when
+    the compiled step is ready to run its first generation.
     """
     t0 = time.perf_counter()
     from quadstep.core import config as config_mod
@@ -319,7 +337,7 @@ def compile_probe(source: TextIO, cache_dir: str | None, n_devices: int | None) 
     cfg = config_mod.from_dict(json.loads(source.read()))
     world = world_mod.load(cfg.world)
     t1 = time.perf_counter()
-    gen = MJXGeneration(world, cfg, n_devices)
+    gen = Generation(world, cfg, n_devices, engine)
     return {
         "import_s": t1 - t0,
         "trace_s": gen.trace_s,

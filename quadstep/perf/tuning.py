@@ -20,7 +20,7 @@ import numpy as np
 
 from quadstep import devices
 from quadstep.errors import BenchError
-from quadstep.perf.timing import measure, prepare_mjx, prepare_native
+from quadstep.perf.timing import measure, prepare_generation
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
@@ -288,8 +288,8 @@ def tuning(s: TuningSettings, log: Callable[[str], Any] = print) -> dict[str, An
     for label, ov in settings:
         cfg = config_mod.override(s.cfg, list(ov))
         world = world_mod.load(cfg.world)
-        items.append(prepare_mjx(world, cfg, s.n_devices)._replace(name=f"mjx|{label}"))
-        items.append(prepare_native(world, cfg, nthread)._replace(name=f"native|{label}"))
+        items.append(prepare_generation(world, cfg, s.n_devices, "mjx")._replace(name=f"mjx|{label}"))
+        items.append(prepare_generation(world, cfg, s.n_devices, "native")._replace(name=f"native|{label}"))
         quality.append(_quality(world, cfg, label, ov, s, nthread))
         log(f"  prepared {label}")
     reference = _reference(s, nthread)

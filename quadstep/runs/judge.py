@@ -96,10 +96,12 @@ def final_evaluation(
     out: Path,
     metrics: Sequence[dict] | None = None,
     video: bool = False,
+    engine: str = "mjx",
 ) -> dict[str, Any]:
-    """Re-evaluate the champion from its generation's starts, judge it from the seed's
-    held-out starts, draw the plots (with the run's ``metrics`` rows; None: no plots) and,
-    with ``video``, film it from the first held-out start it succeeds from (best.mp4).
+    """Re-evaluate the champion from its generation's starts with the ``engine`` that
+    trained it, judge it (MJX, as every run) from the seed's held-out starts, draw the
+    plots (with the run's ``metrics`` rows; None: no plots) and, with ``video``, film it
+    from the first held-out start it succeeds from (best.mp4).
 
     Returns the dict that becomes summary.json.
     """
@@ -109,8 +111,15 @@ def final_evaluation(
     from quadstep.core import evolve, rollout
 
     world, cfg = an.world, an.cfg
-    own = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "training", best.generation))
-    re_fit = float(rollout.aggregate(cfg, jnp.asarray(own.summary.fitness)[None])[0])
+    starts = evolve.run_starts(world, cfg, seed, "training", best.generation)
+    if engine == "native":
+        from quadstep.core import native_rollout
+
+        k = cfg.rollout.n_starts
+        own_fitness = native_rollout.NativeRollout(world, cfg, 1, k).run(best.genome[None], starts).fitness[0]
+    else:
+        own_fitness = an.evaluate(best.genome, starts).summary.fitness
+    re_fit = float(rollout.aggregate(cfg, jnp.asarray(own_fitness)[None])[0])
     held = an.evaluate(best.genome, evolve.run_starts(world, cfg, seed, "heldout"))
     summary = {
         "best_fitness": best.fitness,
@@ -119,8 +128,9 @@ def final_evaluation(
         "reevaluation": {
             "fitness": re_fit,
             "gap": re_fit - best.fitness,
-            "note": "the best genome re-run alone from its generation's starts; a gap is float32 "
-            "batch-layout noise amplified by the gait's sensitivity",
+            "engine": engine,
+            "note": "the best genome re-run alone from its generation's starts by the engine that "
+            "trained it; a gap is float32 batch-layout noise amplified by the gait's sensitivity",
         },
         "heldout": heldout_figures(held, cfg.success.rate),
     }

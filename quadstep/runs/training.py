@@ -135,7 +135,7 @@ class _Setup:
 
 def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Setup:
     from quadstep.core import config as config_mod
-    from quadstep.core import evolve
+    from quadstep.core import evolve, rollout
     from quadstep.core import world as world_mod
 
     config_mod.validate(cfg)
@@ -146,7 +146,9 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
     if keep < 1:
         raise RunError(f"keep_checkpoints={keep}: must be >= 1")
     world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
-    batch, replicated = devices.batch_shardings(n_devices)
+    engine = rollout.resolve_engine(cfg.rollout.engine)
+    # the native engine runs on mujoco.batch's threads (every core): one JAX device is enough
+    batch, replicated = devices.batch_shardings(1 if engine == "native" else n_devices)
     n_dev = 1 if batch is None else batch.mesh.size
     episodes = cfg.ga.population * cfg.rollout.n_starts
     if episodes % n_dev:
@@ -155,7 +157,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
             f"make it a multiple of {n_dev} (or pass n_devices=1)"
         )
     _check_memory(cfg, world)
-    evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated)
+    evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated, engine=engine)
     every = checkpoint_every or cfg.ga.generations_per_call
     return _Setup(
         cfg, seed, out, world, evolver, batch, replicated, n_dev, every, keep,
@@ -226,6 +228,7 @@ def _plan(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progre
         "argv": argv,
         "versions": s.versions,
         "devices": [str(d) for d in jax.local_devices()[: s.n_dev]],
+        "engine": s.evolver.engine,
         "started": _now(),
         "episode_steps": rollout.n_steps(s.cfg),
     }
@@ -266,6 +269,13 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     if saved.seed != s.seed:
         raise RunError(f"resume={s.out}: the run has seed {saved.seed}, not {s.seed}; drop seed=")
     meta, total = saved.meta, s.cfg.ga.generations
+    made_with = meta.get("engine", "mjx")  # runs from before the native engine are MJX runs
+    if made_with != s.evolver.engine:
+        raise RunError(
+            f"resume={s.out}: the run was trained with the {made_with} engine, this one would use "
+            f"{s.evolver.engine} (rollout.engine={s.cfg.rollout.engine!r}); the engines' physics differ "
+            f"in the last bits, so resume it with rollout.engine={made_with!r}"
+        )
     made_on = len(meta.get("devices", [])) or s.n_dev
     if made_on != s.n_dev:
         raise RunError(
@@ -464,7 +474,9 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
         f"final evaluation: the best genome from {cfg.success.heldout_starts} held-out starts"
         + (", and its video" if video else "")
     )
-    summary = judge.final_evaluation(an, s.seed, best, out, metrics if plots else None, video)
+    summary = judge.final_evaluation(
+        an, s.seed, best, out, metrics if plots else None, video, engine=s.evolver.engine
+    )
     summary["champion"] = champion
     if "error" in summary.get("video", {}):
         log(f"warning: {summary['video']['error']}")
