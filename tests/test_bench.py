@@ -41,19 +41,29 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     for text in (
         "MJX, 2 device(s)",
-        "native MuJoCo, 2 threads",
+        "native, 2 threads",
+        "NumPy controller and rules",
+        "native, JAX controller per step",
         "MJX / native throughput",
         "warm, in a fresh",
+        "training (default engine: native)",
     ):
         assert text in r.stdout, r.stdout
     res = json.loads(out.read_text())
-    mj, nt = res["main"][0], res["main"][1]
-    assert (mj["engine"], nt["engine"]) == ("mjx", "native")
+    mj, nt, jx = res["main"][:3]
+    assert (mj["engine"], nt["engine"], jx["engine"]) == ("mjx", "native", "native, JAX controller per step")
     for key in ("env_steps_per_s", "s_per_generation", "compile_s", "peak_bytes", "temp_bytes"):
         assert _positive(mj[key]), key
-    assert _positive(nt["env_steps_per_s"]) and _positive(nt["physics_s"])
-    assert _positive(res["mjx_over_native"])
-    assert _positive(mj["warm_start"]["compile_s"]), mj["warm_start"]
+    for row in (nt, jx):
+        assert (
+            _positive(row["env_steps_per_s"])
+            and _positive(row["physics_s"])
+            and _positive(row["controller_s"])
+        )
+    assert _positive(res["mjx_over_native"]) and res["default_engine"] == "native"
+    for row in (mj, nt):  # each training engine's warm start, from a fresh process
+        assert _positive(row["warm_start"]["compile_s"]) and _positive(row["warm_start"]["total_s"]), row
+    assert res["warm_start_s"] == nt["warm_start"]["total_s"]
     assert res["machine"]["cores"] >= 1 and res["config"]["ga"]["population"] == 4
     profile = {row["engine"]: row for row in res["main"] if "physics only" in row["engine"]}
     assert {"mjx physics only", "native physics only"} <= profile.keys(), list(profile)

@@ -113,6 +113,28 @@ def _play(rules, order, s):
     return rules.summary(ep), r, active
 
 
+def _play_numpy(rules, s):
+    """The native training engine's loop (``native_rollout``): the rules in NumPy on a batch
+    (here of one episode), update -> physics -> mark_unstable, as MJX's order."""
+    f32 = lambda a: np.asarray(a, np.float32)[None]  # noqa: E731
+    ep, rs, actives = rules.init(np.float32, (1,)), [], []
+    for i in range(s.pos.shape[0]):
+        obs = controller.Observation(
+            goal_local=np.zeros((1, 3), np.float32),
+            step_dx=f32(s.pos[i, 0] - rules.step_x),
+            j1=np.zeros((1, 4), np.float32),
+            up_z=f32(s.up_z[i]),
+            pos=f32(s.pos[i]),
+            heading=f32(s.heading[i]),
+        )
+        ep, r, active = rules.update(ep, obs, f32(s.foot[i]), np.asarray(s.top[i], bool)[None], i)
+        ep = rules.mark_unstable(ep, np.asarray(s.blew_up[i : i + 1], bool))
+        rs.append(r[0])
+        actives.append(active[0])
+    summary = rollout.Summary(*(np.asarray(a)[0] for a in rules.summary(ep)))
+    return summary, np.array(rs), np.array(actives)
+
+
 @pytest.fixture(scope="module")
 def play(tiny_world, tiny_cfg):
     """play(seq, at_goal="end", order="mjx") -> numpy (Summary, r (T,), active (T,));
@@ -120,6 +142,9 @@ def play(tiny_world, tiny_cfg):
     compiled = {}
 
     def run(seq: Seq, at_goal: str = "end", order: str = "mjx"):
+        if order == "numpy":
+            cfg = config.replace(tiny_cfg, {"fitness.at_goal": at_goal})
+            return _play_numpy(rollout.EpisodeRules(tiny_world, cfg, xp=np), seq)
         if (at_goal, order) not in compiled:
             cfg = config.replace(tiny_cfg, {"fitness.at_goal": at_goal})
             rules = rollout.EpisodeRules(tiny_world, cfg)
@@ -146,7 +171,9 @@ def first_on_top(seq: Seq) -> np.ndarray:
     return np.where(seq.top.any(0), seq.top.argmax(0), -1)
 
 
-ORDERS = ["mjx", "native"]
+ORDERS = ["mjx", "native", "numpy"]
+"""The call orders the rules are played in: the MJX scan, native.Native (the judge), and the
+native training engine (NumPy on a batch)."""
 
 
 # --- the success path: what the product reports for a walk over the step to the goal ---

@@ -135,11 +135,24 @@ def test_a_second_process_is_refused_while_a_run_holds_the_directory(finished, c
         pass
 
 
-def test_a_resume_on_another_device_count_is_refused(finished, capsys):
+def test_a_resume_with_another_engine_is_refused(finished, capsys):
     meta = json.loads((finished / "run.json").read_text())
-    assert len(meta["devices"]) == 2  # the CLI made it on one device per core
+    assert meta["engine"] == "native"  # rollout.engine="auto" on a CPU
+    meta["engine"] = "mjx"  # as a run from before the native engine reads
+    rundir.write_meta(finished, meta)
     before = _snapshot(finished)
-    rc, err = _main(["--resume", str(finished), "--generations", "4", "--devices", "1"], capsys)
+    rc, err = _main(["--resume", str(finished), "--generations", "4"], capsys)
+    _refused(rc, err, "mjx engine", "rollout.engine='mjx'")
+    assert _snapshot(finished) == before
+
+
+def test_a_resume_of_an_mjx_run_on_another_device_count_is_refused(finished, capsys):
+    meta = json.loads((finished / "run.json").read_text())
+    meta.update(engine="mjx", devices=["TFRT_CPU_0", "TFRT_CPU_1"])  # an MJX run, sharded over 2
+    rundir.write_meta(finished, meta)
+    before = _snapshot(finished)
+    args = ["--resume", str(finished), "--generations", "4", "--engine", "mjx", "--devices", "1"]
+    rc, err = _main(args, capsys)
     _refused(rc, err, "2 devices", "--devices 2")
     assert _snapshot(finished) == before
 

@@ -259,7 +259,9 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     from quadstep.core import config as config_mod
 
     saved = rundir.open_run(s.out)
-    diff = config_mod.diff(config_mod.to_dict(saved.cfg), s.cfg_dict, ignore=config_mod.EXTENSIBLE)
+    # rollout.engine is compared as resolved, below: "auto" and the engine it stands for agree
+    ignore = (*config_mod.EXTENSIBLE, "rollout.engine")
+    diff = config_mod.diff(config_mod.to_dict(saved.cfg), s.cfg_dict, ignore=ignore)
     if diff:
         raise RunError(
             f"resume={s.out}: these settings differ from the run's config.json (run != given): "
