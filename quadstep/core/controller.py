@@ -61,7 +61,7 @@ def ann_inputs(world: World, cfg: ann.ANNConfig, obs: Observation, xp: Any = jnp
     goal_xy = obs.goal_local[..., :2]
     angle = xp.arctan2(goal_xy[..., 1], goal_xy[..., 0])
     scalars = [
-        xp.clip(xp.linalg.norm(goal_xy, axis=-1) / d0, 0.0, 1.0),
+        xp.clip(xp.hypot(goal_xy[..., 0], goal_xy[..., 1]) / d0, 0.0, 1.0),
         xp.clip(angle / math.radians(cfg.angle_scale_deg), -1.0, 1.0),
         xp.clip(-obs.step_dx / cfg.step_scale, -1.0, 1.0),
     ]

@@ -134,6 +134,19 @@ def coupling_matrix(cfg: CPGConfig) -> np.ndarray:
     return w
 
 
+def _neuron_matrix(cfg: CPGConfig) -> np.ndarray:
+    """M (16, 16) over the neurons flattened as 2 i + k: (y.reshape(16) @ M)[2 i + k] is
+    sum_j W[i, j] y_kj - a y_k'i, the coupling and the mutual inhibition of eq (1)."""
+    w = coupling_matrix(cfg)
+    m = np.zeros((N_CPG, 2, N_CPG, 2))
+    for k in range(2):
+        m[:, k, :, k] = w.T  # from neuron k of CPG j to neuron k of CPG i
+    for i in range(N_CPG):
+        m[i, 0, i, 1] -= cfg.a
+        m[i, 1, i, 0] -= cfg.a
+    return m.reshape(2 * N_CPG, 2 * N_CPG)
+
+
 def feed_signs(cfg: CPGConfig) -> np.ndarray:
     """Sign of Feed_i in neuron 2 of each CPG (8,): +1 "same", -1 "opposite"."""
     swing = 1.0 if cfg.swing_feed == "same" else -1.0
@@ -177,7 +190,7 @@ def step(
       The new state.
     """
     dtype = state.x.dtype
-    w = xp.asarray(coupling_matrix(cfg), dtype=dtype)
+    m = xp.asarray(_neuron_matrix(cfg), dtype=dtype)
     h = dt / cfg.substeps
     sign2 = xp.asarray(feed_signs(cfg), dtype=dtype)
     feed2 = xp.stack([feed, sign2 * feed], axis=-1)  # (..., 8, 2): Feed_1i, Feed_2i
@@ -186,7 +199,9 @@ def step(
     x, v = state.x, state.v
     for _ in range(cfg.substeps):  # unrolled: substeps is small (2 by default)
         y = xp.maximum(x, 0.0)
-        drive = drive0 + w @ y - cfg.a * y[..., ::-1] - b2 * v
+        # sum_j w_ij y_kj - a y_k'i as one matrix product over the 16 neurons: one call for a batch
+        inputs = (y.reshape(-1, 2 * N_CPG) @ m).reshape(y.shape)
+        drive = drive0 + inputs - b2 * v
         x, v = x + (h / cfg.tau) * (drive - x), v + (h / cfg.tau_prime) * (y - v)
     return CPGState(x, v)
 

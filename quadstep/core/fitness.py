@@ -84,10 +84,10 @@ def step_reward(cfg: FitnessConfig, distance: Any, cos_angle: Any, xp: Any = jnp
 
 
 def heading_cos(heading_xy: Any, to_goal_xy: Any, xp: Any = jnp) -> Any:
-    """cos of the angle between heading and goal direction, (...,2) -> (...).
+    """cos of the angle between two horizontal directions, (..., 2) -> (...).
 
     A zero vector (torso exactly on the goal, or heading straight up) gives 1:
     there is no direction to miss."""
-    num = xp.sum(heading_xy * to_goal_xy, axis=-1)
-    den = xp.linalg.norm(heading_xy, axis=-1) * xp.linalg.norm(to_goal_xy, axis=-1)
+    num = heading_xy[..., 0] * to_goal_xy[..., 0] + heading_xy[..., 1] * to_goal_xy[..., 1]
+    den = xp.hypot(heading_xy[..., 0], heading_xy[..., 1]) * xp.hypot(to_goal_xy[..., 0], to_goal_xy[..., 1])
     return xp.where(den > 1e-9, num / xp.where(den > 1e-9, den, 1.0), 1.0)

@@ -375,7 +375,7 @@ class EpisodeRules:
         """
         fcfg, xp = self.fcfg, self.xp
         to_goal = self.goal_xy - obs.pos[..., :2]
-        dist = xp.linalg.norm(to_goal, axis=-1)
+        dist = xp.hypot(to_goal[..., 0], to_goal[..., 1])
         cos_a = fitness.heading_cos(obs.heading[..., :2], to_goal, xp)
 
         # Is the episode still running at this state?  (ep.unstable: the physics
