@@ -331,7 +331,12 @@ def _make_run(d: Path, tiny_cfg, block_state, ckpt_cfg=None, versions=None) -> P
     d.mkdir(parents=True)
     cfg_dict = config.to_dict(tiny_cfg)
     (d / "config.json").write_text(json.dumps(cfg_dict, indent=2) + "\n")
-    (d / "run.json").write_text(json.dumps({"seed": 0, "started": "2026-12-14T00:00:00+0000"}))
+    meta = {
+        "seed": 0,
+        "engine": "native",
+        "started": "2026-12-14T00:00:00+0000",
+    }  # rollout.engine="auto" on CPU
+    (d / "run.json").write_text(json.dumps(meta))
     rundir.write_metrics(d, rows)
     checkpoint.save(
         d, state, rows, rundir.METRIC_FIELDS, ckpt_cfg or cfg_dict, 0, versions or rundir.versions()

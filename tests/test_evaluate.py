@@ -62,15 +62,20 @@ def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
     np.testing.assert_allclose(t.qpos[:-1, :3], t.pos[1:], atol=1e-6)
 
 
-def test_training_starts_give_back_the_training_fitness(tiny_run, tiny_analyser):
+def test_training_starts_give_back_the_training_fitness(tiny_run):
+    """The champion's training fitness is its starts' aggregate (the worst, by default), re-run
+    alone by the engine that trained it: exactly (a native episode does not depend on its batch)."""
+    from quadstep.core import evolve, native_rollout
+
     run = qs.load(tiny_run[0])
-    per_start = [
-        float(run_episode(run, k, starts="training", analyser=tiny_analyser).summary.fitness)
-        for k in range(run.cfg.rollout.n_starts)
-    ]
-    # the champion's training fitness is its starts' aggregate (the worst, by default), re-run exactly
-    agg = float(rollout.aggregate(run.cfg, np.asarray(per_start)[None])[0])
-    assert agg == pytest.approx(run.best.fitness, rel=1e-4)
+    assert run.meta["engine"] == "native"  # rollout.engine="auto" on a CPU
+    k = run.cfg.rollout.n_starts
+    starts = evolve.run_starts(run.world, run.cfg, run.seed, "training", run.best.generation)
+    per_start = (
+        native_rollout.NativeRollout(run.world, run.cfg, 1, k).run(run.best_genome[None], starts).fitness
+    )
+    assert float(rollout.aggregate(run.cfg, per_start)[0]) == run.best.fitness
+    assert run.summary["reevaluation"] == {**run.summary["reevaluation"], "gap": 0.0, "engine": "native"}
 
 
 def test_native_engine_runs_the_same_gait(evaluated, cache_dir):
