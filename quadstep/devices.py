@@ -99,7 +99,8 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
             "choose another, or cache_dir='' to compile without it"
         ) from None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # 0.1 s: the small start-up functions too (generation 0's init), which a warm start loads
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 

@@ -335,8 +335,14 @@ class Evolver:
         else:
             self.evaluate = rollout.make_evaluate(world, cfg, sharding)
         self.block = jax.jit(self._block)
+        self._init_jit = jax.jit(self._init)  # one call, not dozens of op-by-op compiles
 
     def init(self) -> EvolveState:
+        """Generation 0's state: the prior sample (its first genome the prior mean), the
+        strategy initialised on it."""
+        return self._init_jit()
+
+    def _init(self) -> EvolveState:
         cfg = self.cfg
         k_sample, k_state = jax.random.split(self.keys.init)
         genomes = ann.sample(cfg.ann, k_sample, cfg.ga.population)

@@ -24,11 +24,11 @@ import jax.numpy as jnp
 import mujoco
 
 from quadstep import constants as C
-from quadstep._mjx import mjx
 from quadstep.core import ann, controller, cpg, fitness
 from quadstep.core.world import World
 
 if TYPE_CHECKING:
+    from quadstep._mjx import mjx
     from quadstep.core.config import Config
 
 
@@ -448,6 +448,8 @@ def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..
     that it is not baked into the compiled code.  The function is pure and not
     jitted: vmap and jit it where it is used.
     """
+    from quadstep._mjx import mjx  # here: the native engine never needs MJX (an import of ~1 s)
+
     steps = n_steps(cfg)
     mx0 = mjx.put_model(world.model)
     template = mjx.make_data(mx0)

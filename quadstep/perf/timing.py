@@ -105,9 +105,10 @@ class Generation:
     def __init__(self, world: World, cfg: Config, n_devices: int | None, engine: str = "mjx"):
         import jax
 
-        from quadstep._mjx import mjx
         from quadstep.core import evolve
 
+        if engine != "native":
+            from quadstep._mjx import mjx
         batch, rep = devices.batch_shardings(1 if engine == "native" else n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
         episodes = cfg.ga.population * cfg.rollout.n_starts
@@ -118,7 +119,8 @@ class Generation:
             )
         put = (lambda x: jax.device_put(x, rep)) if rep is not None else (lambda x: x)
         t0 = time.perf_counter()
-        self.mx = put(mjx.put_model(world.model))
+        # the native engine's batch holds its own model: no mjx.Model (nor MJX's import) for it
+        self.mx = None if engine == "native" else put(mjx.put_model(world.model))
         self.evolver = evolve.Evolver(world, cfg, 0, sharding=batch, replicated=rep, engine=engine)
         self.state = put(self.evolver.init())
         self.total = np.int32(2**30)

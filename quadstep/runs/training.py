@@ -156,7 +156,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
             f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
             f"make it a multiple of {n_dev} (or pass n_devices=1)"
         )
-    _check_memory(cfg, world)
+    _check_memory(cfg, world, engine)
     evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated, engine=engine)
     every = checkpoint_every or cfg.ga.generations_per_call
     return _Setup(
@@ -180,16 +180,22 @@ class _Start:
     history: list = field(default_factory=list, repr=False)
 
 
-def _check_memory(cfg, world) -> None:
+def _check_memory(cfg, world, engine: str) -> None:
     """RunError if the compiled generation cannot fit in this machine's memory (an estimate:
     every episode's physics state a few times over, and the population's genomes), before
     anything is allocated or written."""
     import jax
+    import mujoco
 
-    from quadstep._mjx import mjx
+    if engine == "native":  # a state row and the bound outputs per episode, float64
+        m = world.model
+        full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        per_episode = 8 * (mujoco.mj_stateSize(m, full) + m.nsensordata + 3 * m.nsite + m.nu)
+    else:
+        from quadstep._mjx import mjx
 
-    data = mjx.make_data(world.model)
-    per_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
+        data = mjx.make_data(world.model)
+        per_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
     episodes = cfg.ga.population * cfg.rollout.n_starts
     need = EPISODE_COPIES * per_episode * episodes + GENOME_COPIES * 4 * cfg.ga.population * cfg.ann.n_genes
     have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -343,15 +349,20 @@ def deferred_signals(signums: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM))
 
 
 def _initial(s: _Setup, start: _Start) -> tuple[Any, Any]:
-    """(the mjx.Model, the state to start from), placed on the devices."""
+    """(the mjx.Model or None, the state to start from), placed on the devices."""
     import jax
 
-    from quadstep._mjx import mjx
     from quadstep.core import evolve
 
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
     state = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
-    return put(mjx.put_model(s.world.model)), put(state)
+    # the native engine's batch holds its own model: no mjx.Model (nor MJX's import) for it
+    if s.evolver.engine == "native":
+        return None, put(state)
+    from quadstep._mjx import mjx
+
+    mx = put(mjx.put_model(s.world.model))
+    return mx, put(state)
 
 
 def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) -> tuple[Any, list, float]:
