@@ -35,15 +35,12 @@ import mujoco.batch
 import numpy as np
 
 from quadstep._mjx import mjx
-from quadstep.core import ann, controller, rollout
+from quadstep.core import ann, controller, native_rollout, rollout
 
 if TYPE_CHECKING:
     from quadstep.core.analysis import Evaluation
     from quadstep.core.config import Config
     from quadstep.core.world import World
-
-_STATE = ("qpos", "qvel", "qacc_warmstart", "time")
-"""State fields saved before each step, to put back where a step is discarded."""
 
 
 class Native:
@@ -71,7 +68,7 @@ class Native:
         self.timing: dict[str, float] = {}
         self.batch = mujoco.batch.Batch(world.model, self.nsim, nthread=nthread)
         b = self.batch
-        self._state = {f: b.bind(f) for f in _STATE}
+        self._state = {f: b.bind(f) for f in native_rollout.STATE_FIELDS}
         self._ctrl = b.bind("ctrl")
         self._sensordata = b.bind("sensordata")
         self._site_xpos = b.bind("site_xpos")
@@ -186,19 +183,7 @@ class Native:
 
     def _physics_step(self, prev: dict[str, np.ndarray], dt: float) -> np.ndarray:
         """One mj_step of every simulation; discard (and report, (nsim,) bool) the unstable ones."""
-        state = self._state
-        failed = np.zeros(self.nsim, bool)
-        try:
-            self.batch.step()
-        except mujoco.batch.SimulationError as e:  # those kept their state; treat as unstable
-            failed[np.asarray(e.ids)] = True
-        # native MuJoCo resets a simulation whose state diverges (time goes back to ~0)
-        reset = state["time"] < prev["time"] + 0.5 * dt
-        blew_up = failed | reset | ~rollout.sane(state["qpos"], state["qvel"], xp=np)
-        if blew_up.any():
-            for f, a in state.items():
-                a[blew_up] = prev[f][blew_up]
-        return blew_up
+        return native_rollout.physics_step(self.batch, self._state, prev, dt)
 
 
 def evaluate(

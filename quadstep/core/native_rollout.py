@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     from quadstep.core.config import Config
     from quadstep.core.world import World
 
-_STATE = ("qpos", "qvel", "qacc_warmstart", "time")
+STATE_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time")
 """State fields saved before each step, to put back where a step is discarded."""
 
 
@@ -66,7 +66,7 @@ class NativeRollout:
         self.rules = rollout.EpisodeRules(world, cfg, xp=np)
         self.batch = mujoco.batch.Batch(world.model, self.n, nthread=nthread)
         b = self.batch
-        self._state = {f: b.bind(f) for f in _STATE}
+        self._state = {f: b.bind(f) for f in STATE_FIELDS}
         self._ctrl = b.bind("ctrl")
         self._sensordata = b.bind("sensordata")
         self._site_xpos = b.bind("site_xpos")
@@ -124,27 +124,33 @@ class NativeRollout:
         return rules.summary(ep)
 
     def _physics_step(self, prev: dict[str, np.ndarray]) -> np.ndarray:
-        """One mj_step of every simulation; discard (and report, (n,) bool) the unstable ones."""
-        state = self._state
-        failed = np.zeros(self.n, bool)
-        try:
-            self.batch.step()
-        except mujoco.batch.SimulationError as e:  # those kept their state; treat as unstable
-            failed[np.asarray(e.ids)] = True
-        # native MuJoCo resets a simulation whose state diverges (time goes back to ~0)
-        reset = state["time"] < prev["time"] + 0.5 * self._dt
-        qpos, qvel = state["qpos"], state["qvel"]
-        # the whole batch at once first (a NaN fails it too): per-row checks cost more than the rest
-        all_sane = (
-            np.abs(qvel).max() < rollout.MAX_SPEED
-            and np.abs(qpos[:, :3]).max() < rollout.MAX_EXTENT
-            and np.isfinite(qpos).all()
-        )
-        blew_up = failed | reset if all_sane else failed | reset | ~rollout.sane(qpos, qvel, xp=np)
-        if blew_up.any():
-            for f, a in state.items():
-                a[blew_up] = prev[f][blew_up]
-        return blew_up
+        return physics_step(self.batch, self._state, prev, self._dt)
+
+
+def physics_step(
+    batch: mujoco.batch.Batch, state: dict[str, np.ndarray], prev: dict[str, np.ndarray], dt: float
+) -> np.ndarray:
+    """One mj_step of every simulation of ``batch``; the unstable ones (returned, (nsim,)
+    bool) are put back to ``prev`` (copies of the bound ``state`` fields ``STATE_FIELDS``)."""
+    failed = np.zeros(batch.nsim, bool)
+    try:
+        batch.step()
+    except mujoco.batch.SimulationError as e:  # those kept their state; treat as unstable
+        failed[np.asarray(e.ids)] = True
+    # native MuJoCo resets a simulation whose state diverges (time goes back to ~0)
+    reset = state["time"] < prev["time"] + 0.5 * dt
+    qpos, qvel = state["qpos"], state["qvel"]
+    # the whole batch at once first (a NaN fails it too): per-row checks cost more than the rest
+    all_sane = (
+        np.abs(qvel).max() < rollout.MAX_SPEED
+        and np.abs(qpos[:, :3]).max() < rollout.MAX_EXTENT
+        and np.isfinite(qpos).all()
+    )
+    blew_up = failed | reset if all_sane else failed | reset | ~rollout.sane(qpos, qvel, xp=np)
+    if blew_up.any():
+        for f, a in state.items():
+            a[blew_up] = prev[f][blew_up]
+    return blew_up
 
 
 def make_evaluate(world: World, cfg: Config, *, nthread: int = 0) -> Any:
