@@ -308,10 +308,19 @@ def run_starts(
     raise ValueError(f"start set {which!r}: choose one of {', '.join(START_SETS)}")
 
 
+def shardings(engine: str, n_devices: int | None = None) -> tuple[Any, Any]:
+    """``devices.batch_shardings`` for an engine's generation: the native engine runs on
+    one JAX device (its batch uses every core), MJX over ``n_devices`` (None: all)."""
+    from quadstep import devices
+
+    return devices.batch_shardings(1 if rollout.resolve_engine(engine) == "native" else n_devices)
+
+
 class Evolver:
     """Builds the jitted pieces of a run for one world and config.
 
-    engine: "mjx" or "native" (``rollout.resolve_engine``); "native" takes no sharding.
+    engine: "mjx" or "native" (``rollout.resolve_engine``); "native" takes no sharding
+    (``shardings``), and ``native`` is then its ``NativeRollout`` (None with MJX).
     ``init()`` makes generation 0's state; ``block(mx, state, n_total)`` runs
     ``ga.generations_per_call`` generations (those at or past n_total are
     skipped, so the last block needs no second compilation) and returns the
@@ -328,14 +337,26 @@ class Evolver:
         self.strategy, self.params = make_strategy(cfg.ga, cfg.ann.n_genes)
         self.population_based = isinstance(self.strategy, PopulationBasedAlgorithm)
         self.engine = rollout.resolve_engine(engine)
+        self.native = None
         if self.engine == "native":  # the episodes on mujoco.batch, every core; the GA stays jitted
             from quadstep.core import native_rollout
 
-            self.evaluate = native_rollout.make_evaluate(world, cfg)
+            self.native = native_rollout.NativeRollout(world, cfg, cfg.ga.population, cfg.rollout.n_starts)
+            self.evaluate = native_rollout.make_evaluate(self.native)
         else:
             self.evaluate = rollout.make_evaluate(world, cfg, sharding)
         self.block = jax.jit(self._block)
         self._init_jit = jax.jit(self._init)  # one call, not dozens of op-by-op compiles
+
+    def model(self) -> Any:
+        """The mjx.Model ``block`` takes, placed like the state (None for the native engine,
+        whose batch holds its own model: no MJX import for it)."""
+        if self.engine == "native":
+            return None
+        from quadstep._mjx import mjx
+
+        mx = mjx.put_model(self.world.model)
+        return mx if self.replicated is None else jax.device_put(mx, self.replicated)
 
     def init(self) -> EvolveState:
         """Generation 0's state: the prior sample (its first genome the prior mean), the

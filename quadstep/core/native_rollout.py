@@ -46,8 +46,8 @@ class NativeRollout:
 
     Build once (the batch and its bound arrays are reused) and call ``run`` once
     per generation.  After a run, ``timing`` holds its seconds in the controller
-    and rules (NumPy), in the physics (``Batch.step``) and in the rest (copies,
-    the stability check).
+    and rules (NumPy, with the copy of the state), in the physics (``physics_step``:
+    ``Batch.step`` and the stability check) and in the rest.
 
     Args:
       world, cfg: the world and config (cfg.rollout.episode_seconds sets the steps).
@@ -114,7 +114,7 @@ class NativeRollout:
                 prev = {f: a.copy() for f, a in state.items()}
                 self._ctrl[:] = ctrl.reshape(self.n, -1)
                 t1 = time.perf_counter()
-                blew_up = self._physics_step(prev)
+                blew_up = physics_step(self.batch, state, prev, self._dt)
                 t2 = time.perf_counter()
                 ep = rules.mark_unstable(ep, blew_up.reshape(p, k))
                 t_ctrl += t1 - t0
@@ -122,9 +122,6 @@ class NativeRollout:
         total = time.perf_counter() - t_run
         self.timing = {"controller": t_ctrl, "physics": t_phys, "host": total - t_ctrl - t_phys}
         return rules.summary(ep)
-
-    def _physics_step(self, prev: dict[str, np.ndarray]) -> np.ndarray:
-        return physics_step(self.batch, self._state, prev, self._dt)
 
 
 def physics_step(
@@ -153,15 +150,15 @@ def physics_step(
     return blew_up
 
 
-def make_evaluate(world: World, cfg: Config, *, nthread: int = 0) -> Any:
+def make_evaluate(engine: NativeRollout) -> Any:
     """``evaluate(mx, genomes, starts) -> Summary`` for ``evolve.Evolver``, as
     ``rollout.make_evaluate`` builds for MJX: jit-traceable, the episodes run on the
-    host by ``NativeRollout`` (mx is not used: the batch holds the model).
+    host by ``engine`` (mx is not used: the batch holds the model).
 
     genomes (P, n_genes), starts: K starts; returns Summary (P, K)."""
     import jax
 
-    engine = NativeRollout(world, cfg, cfg.ga.population, cfg.rollout.n_starts, nthread=nthread)
+    world, cfg = engine.world, engine.cfg
 
     def host(genomes, qpos, x, v) -> rollout.Summary:
         summary = engine.run(np.asarray(genomes), rollout.Start(qpos=qpos, cpg=cpg.CPGState(x, v)))
@@ -176,5 +173,4 @@ def make_evaluate(world: World, cfg: Config, *, nthread: int = 0) -> Any:
     def evaluate(mx, genomes, starts: rollout.Start) -> rollout.Summary:
         return jax.pure_callback(host, shapes, genomes, starts.qpos, starts.cpg.x, starts.cpg.v)
 
-    evaluate.engine = engine
     return evaluate

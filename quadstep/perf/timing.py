@@ -107,9 +107,7 @@ class Generation:
 
         from quadstep.core import evolve
 
-        if engine != "native":
-            from quadstep._mjx import mjx
-        batch, rep = devices.batch_shardings(1 if engine == "native" else n_devices)
+        batch, rep = evolve.shardings(engine, n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
         episodes = cfg.ga.population * cfg.rollout.n_starts
         if episodes % self.n_devices:
@@ -119,9 +117,8 @@ class Generation:
             )
         put = (lambda x: jax.device_put(x, rep)) if rep is not None else (lambda x: x)
         t0 = time.perf_counter()
-        # the native engine's batch holds its own model: no mjx.Model (nor MJX's import) for it
-        self.mx = None if engine == "native" else put(mjx.put_model(world.model))
         self.evolver = evolve.Evolver(world, cfg, 0, sharding=batch, replicated=rep, engine=engine)
+        self.mx = self.evolver.model()
         self.state = put(self.evolver.init())
         self.total = np.int32(2**30)
         lowered = self.evolver.block.lower(self.mx, self.state, self.total)
@@ -191,7 +188,7 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
     from quadstep.core import rollout
 
     gen = Generation(world, cfg, n_devices, engine)
-    native = getattr(gen.evolver.evaluate, "engine", None)
+    native = gen.evolver.native
 
     def call():
         gen()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from quadstep import __version__, devices
+from quadstep import __version__
 from quadstep import constants as C
 from quadstep.errors import Interrupted, RunError
 from quadstep.runs import checkpoint, progress, rundir
@@ -147,8 +147,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
         raise RunError(f"keep_checkpoints={keep}: must be >= 1")
     world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
     engine = rollout.resolve_engine(cfg.rollout.engine)
-    # the native engine runs on mujoco.batch's threads (every core): one JAX device is enough
-    batch, replicated = devices.batch_shardings(1 if engine == "native" else n_devices)
+    batch, replicated = evolve.shardings(engine, n_devices)
     n_dev = 1 if batch is None else batch.mesh.size
     episodes = cfg.ga.population * cfg.rollout.n_starts
     if episodes % n_dev:
@@ -356,13 +355,7 @@ def _initial(s: _Setup, start: _Start) -> tuple[Any, Any]:
 
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
     state = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
-    # the native engine's batch holds its own model: no mjx.Model (nor MJX's import) for it
-    if s.evolver.engine == "native":
-        return None, put(state)
-    from quadstep._mjx import mjx
-
-    mx = put(mjx.put_model(s.world.model))
-    return mx, put(state)
+    return s.evolver.model(), put(state)
 
 
 def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) -> tuple[Any, list, float]:
