@@ -12,6 +12,7 @@ import argparse
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
 
@@ -133,6 +134,19 @@ def enable_cache(args: argparse.Namespace) -> None:
 _stopped_by = [signal.SIGINT]
 _RETRY_S = 0.25
 """Seconds between raises of a stop that has not arrived yet (see ``stop_on_signals``)."""
+
+
+def process_start() -> float:
+    """``time.time()`` when this process began (Linux: /proc/self/stat; elsewhere, now):
+    what a command's "time from its start" counts from, the interpreter's start-up included."""
+    try:
+        with open("/proc/self/stat") as fh:
+            ticks = int(fh.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return time.time() - (uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return time.time()
 
 
 def stop_on_signals() -> None:

@@ -76,6 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="rollout.engine: what runs the episodes; native (mujoco.batch, NumPy controller) or "
         f"mjx (the compiled MJX scan); auto: native on CPU, mjx on GPU (default {d.rollout.engine})",
     )
+    p.add_argument(
+        "--until-success",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="ga.until_success: after every block, judge the best candidates on the validation "
+        "starts and stop once one succeeds (--generations is then the most it runs); "
+        f"--no-until-success runs every generation (default {str(d.ga.until_success).lower()})",
+    )
     p.add_argument("--out", default=None, help="run directory (default: runs/seed<SEED>-<time>)")
     _cli.add_config_options(p)
     p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
@@ -129,6 +137,7 @@ def resolve_config(args: argparse.Namespace, base: Any = None) -> Any:
         "ga.generations": args.generations,
         "ga.strategy": args.strategy,
         "rollout.engine": args.engine,
+        "ga.until_success": args.until_success,
     }
     return _cli.resolve_config(args, base, flags)
 
@@ -167,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    # the time to success counts from the command's start (a call from Python: from here)
+    started = _cli.process_start() if argv is None else time.time()
     args = build_parser().parse_args(argv)
     from quadstep.core import config as config_mod
     from quadstep.runs import progress, rundir, training
@@ -191,6 +202,7 @@ def _main(argv: list[str] | None) -> int:
                 checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,
                 n_devices=args.devices or None, log=report,
                 argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
+                started=started,
             )  # fmt: skip
             report(rundir.describe(out))
             report(f"watch it walk: python -m quadstep.evaluate {shlex.quote(str(out))}")

@@ -24,7 +24,7 @@ import pytest
 
 from quadstep._mjx import mjx
 from quadstep.core import ann, evolve
-from quadstep.runs import checkpoint
+from quadstep.runs import checkpoint, rundir
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -262,7 +262,7 @@ def tiny(generations: int) -> list[str]:
 
 OPTIONS = ["--no-plots", "--no-video", "--checkpoint-every", "1"]
 """Run options (not config): --resume is given them again."""
-WALL_CLOCK = ("wall_s", "env_steps_per_s")
+WALL_CLOCK = rundir.WALL_FIELDS
 """metrics.csv columns that are timings, excluded from the bit-for-bit comparison."""
 LOOP_S = 0.6
 """Kills in the loop come within this many seconds after the process's first checkpoint
@@ -413,15 +413,15 @@ def _interrupt_and_resume(tmp_path, cache_dir, generations, plan, seed):
     return out, trials
 
 
-def _metrics(out: Path) -> list[dict]:
+def _metrics(out: Path, skip: tuple[str, ...] = ()) -> list[dict]:
     rows = list(csv.DictReader(open(out / "metrics.csv")))
-    return [{k: v for k, v in r.items() if k not in WALL_CLOCK} for r in rows]
+    return [{k: v for k, v in r.items() if k not in (*WALL_CLOCK, *skip)} for r in rows]
 
 
-def _assert_same_run(out: Path, ref: Path, generations: int):
-    """Bit for bit: metrics.csv (but its wall-clock columns), best.npz, best_history.npz,
-    summary.json (but its timings), and the final checkpoint's state."""
-    assert _metrics(out) == _metrics(ref)
+def _assert_same_run(out: Path, ref: Path, generations: int, skip: tuple[str, ...] = ()):
+    """Bit for bit: metrics.csv (but its wall-clock columns and ``skip``), best.npz,
+    best_history.npz, summary.json (but its timings), and the final checkpoint's state."""
+    assert _metrics(out, skip) == _metrics(ref, skip)
     assert len(_metrics(out)) == generations
     for name in ("best.npz", "best_history.npz"):
         with np.load(out / name) as a, np.load(ref / name) as b:
@@ -433,7 +433,7 @@ def _assert_same_run(out: Path, ref: Path, generations: int):
     assert sa == sb
     ca, _ = checkpoint.read(checkpoint.path_for(out, generations))
     cb, _ = checkpoint.read(checkpoint.path_for(ref, generations))
-    keep = lambda z: {k: v for k, v in z.items() if not k.endswith(WALL_CLOCK)}  # noqa: E731
+    keep = lambda z: {k: v for k, v in z.items() if not k.endswith((*WALL_CLOCK, *skip))}  # noqa: E731
     ca, cb = keep(ca), keep(cb)
     assert ca.keys() == cb.keys()
     for k in ca:
@@ -529,7 +529,9 @@ def test_a_finished_run_extended_with_more_generations_is_the_longer_run(
     assert p.returncode == 0, log[-2000:]
     assert f"extending {out} from 7 to {GENERATIONS} generations" in log
     assert json.loads((out / "config.json").read_text())["ga"]["generations"] == GENERATIONS
-    _assert_same_run(out, ref.wait(), GENERATIONS)
+    # the success check ran after the short run's last (masked) block, so its validation
+    # rate sits on row 6, not on the block's row 7: a record of the check, not of evolution
+    _assert_same_run(out, ref.wait(), GENERATIONS, skip=("validation_success",))
     # and it cannot be shortened again, nor resumed with another setting (refused in this
     # process: the command's own code path, without a second jax start-up)
     import quadstep.train as train_cli

@@ -258,8 +258,9 @@ def test_a_full_disk_is_one_error_line_and_the_run_resumes_to_the_same_result(
     assert rc == 0, capsys.readouterr().err
     ref = tiny_run[0]
     wall = set(rundir.WALL_FIELDS)
-    rows = [{k: v for k, v in r.items() if k not in wall} for r in rundir.read_metrics(out)]
-    assert rows == [{k: v for k, v in r.items() if k not in wall} for r in rundir.read_metrics(ref)]
+    # NaN (a row without a validation check) is never equal to itself: compared as None
+    same = lambda rows: [{k: None if v != v else v for k, v in r.items() if k not in wall} for r in rows]  # noqa: E731
+    assert same(rundir.read_metrics(out)) == same(rundir.read_metrics(ref))
     a, b = rundir.read_best(out, 400), rundir.read_best(ref, 400)
     np.testing.assert_array_equal(a.genome, b.genome)
     assert (a.fitness, a.generation) == (b.fitness, b.generation)

@@ -246,6 +246,20 @@ def load(path: str | Path) -> Config:
     return from_dict(d)
 
 
+ADDED_LATER = {"ga.until_success": False}
+"""Fields added after runs were first saved, with the value that means what a run's
+config.json without them ran (it ran every generation): ``load_saved`` fills them in."""
+
+
+def load_saved(path: str | Path) -> Config:
+    """A run's config.json (``load``), a field it lacks from ``ADDED_LATER`` taking the value
+    that run was made with, not today's default."""
+    cfg = load(path)
+    d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+    missing = {k: v for k, v in ADDED_LATER.items() if k.split(".")[1] not in (d.get(k.split(".")[0]) or {})}
+    return replace(cfg, missing) if missing else cfg
+
+
 def save(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
 
@@ -307,6 +321,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"ga.crossover_rate={ga.crossover_rate} must be in [0, 1]")
     if not ga.mutation_std > 0:
         raise ConfigError(f"ga.mutation_std={ga.mutation_std} must be > 0")
+    if not ga.learning_rate > 0:
+        raise ConfigError(f"ga.learning_rate={ga.learning_rate} must be > 0")
     if ga.strategy not in STRATEGIES:
         near = difflib.get_close_matches(ga.strategy, STRATEGIES, n=1)
         hint = f" Did you mean {near[0]!r}?" if near else ""
@@ -315,6 +331,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
     if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0:
         raise ConfigError("ga.champion_candidates and ga.champion_starts must be >= 0")
+    if cfg.ga.until_success and cfg.ga.champion_starts < 1:
+        raise ConfigError(
+            "ga.until_success=true judges candidates on the validation starts: set "
+            "ga.champion_starts >= 1, or ga.until_success=false"
+        )
     try:  # the strategy's own constraints (e.g. open_es needs an even population)
         make_strategy(ga, cfg.ann.n_genes)
     except ValueError as e:

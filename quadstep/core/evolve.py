@@ -55,7 +55,9 @@ class GAConfig:
     tournament: tournament size for parent selection (elitist_ga).
     crossover_rate: chance that a gene comes from the second parent.
     mutation_std: std of the Gaussian mutation (GAs) or of the search
-      distribution at the start (ES), in genome units.
+      distribution at the start (ES; open_es keeps it), in genome units.
+    learning_rate: the step of the ES optimisers that take one: open_es (optax Adam)
+      and pgpe (ClipUp, its speed capped at twice this); the others ignore it.
     generations_per_call: generations scanned in one compiled call (logging,
       checkpoints and Ctrl-C happen between calls).
     champion_candidates: at the end, the best-so-far genome and this many of the
@@ -63,6 +65,9 @@ class GAConfig:
       validation starts, and the best of them becomes best.npz (0: the best-so-far,
       whose record is the maximum of many noisy scores, a winner's curse).
     champion_starts: validation starts of that final choice.
+    until_success: after every block, judge the champion candidates on the validation
+      starts and stop the run once one succeeds from ``success.rate`` of them
+      (``quadstep.runs.until_success``); ``generations`` is then the most it runs.
     """
 
     strategy: str = "elitist_ga"
@@ -72,9 +77,11 @@ class GAConfig:
     tournament: int = 3
     crossover_rate: float = 0.5
     mutation_std: float = 0.05
+    learning_rate: float = 0.01
     generations_per_call: int = 5
     champion_candidates: int = 8
     champion_starts: int = 32
+    until_success: bool = True
 
 
 @struct.dataclass
@@ -144,6 +151,24 @@ def _simple_ga(cfg: GAConfig, solution):
     return s, s.default_params.replace(crossover_rate=cfg.crossover_rate)
 
 
+def _open_es(cfg: GAConfig, solution):
+    # evosax's defaults (SGD 1e-3, std 1.0) are for unit-scale problems; ours is ~0.05
+    s = ea.Open_ES(
+        cfg.population, solution, optimizer=optax.adam(cfg.learning_rate),
+        std_schedule=optax.constant_schedule(cfg.mutation_std),
+    )  # fmt: skip
+    return s, s.default_params
+
+
+def _pgpe(cfg: GAConfig, solution):
+    from evosax.core.optimizer import clipup
+
+    s = ea.PGPE(
+        cfg.population, solution, optimizer=clipup(cfg.learning_rate, max_velocity=2 * cfg.learning_rate)
+    )
+    return s, s.default_params.replace(std_init=cfg.mutation_std)
+
+
 def _evosax(name: str):
     def make(cfg: GAConfig, solution):
         s = ea.algorithms[name](population_size=cfg.population, solution=solution)
@@ -163,8 +188,9 @@ STRATEGIES = {
     "mr15_ga": _evosax("MR15_GA"),
     "cma_es": _evosax("CMA_ES"),
     "sep_cma_es": _evosax("Sep_CMA_ES"),
-    "open_es": _evosax("Open_ES"),
+    "open_es": _open_es,
     "snes": _evosax("SNES"),
+    "pgpe": _pgpe,
 }
 """Strategy names for ``ga.strategy``; all but elitist_ga are evosax's own."""
 

@@ -97,7 +97,7 @@ def restore_state(arrays: dict[str, np.ndarray], template: Any, where: str = "ch
 def _metric_arrays(metrics: list[dict], fields: tuple[str, ...]) -> dict[str, np.ndarray]:
     out = {}
     for f in fields:
-        col = [row[f] for row in metrics]
+        col = [row.get(f, np.nan) for row in metrics]  # a column added since an old row was written
         # one dtype per column that gives the rows' Python types back (bool, int, float)
         if col and all(isinstance(v, bool) for v in col):
             kind = np.bool_

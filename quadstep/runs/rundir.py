@@ -95,13 +95,20 @@ METRIC_FIELDS = (
     "reached",
     "fallen",
     "unstable",
+    "validation_success",
     "wall_s",
     "env_steps_per_s",
+    "elapsed_s",
 )
 """metrics.csv's columns: ``evolve.GenMetrics`` (fitness E of the population, aggregated
-over starts as ``rollout.aggregate`` says) and the block's wall seconds per generation
-and env-steps/s."""
-WALL_FIELDS = ("wall_s", "env_steps_per_s")
+over starts as ``rollout.aggregate`` says); validation_success, on a block's last row when
+``ga.until_success`` is on (empty otherwise), the highest success rate of the champion
+candidates from the validation starts (``quadstep.runs.until_success``); the block's wall
+seconds per generation and env-steps/s; elapsed_s, the wall seconds from the command's
+start (compile included, every resumed part added) to the end of that generation.  The
+run's time to success is the elapsed_s of the row whose validation_success reached
+``success.rate`` (summary.json's time_to_success_s)."""
+WALL_FIELDS = ("wall_s", "env_steps_per_s", "elapsed_s")
 """The metrics columns that depend on the machine, not on the run's config and seed."""
 
 
@@ -288,7 +295,7 @@ def open_run(run_dir: str | Path, overrides: Iterable[str] = ()) -> SavedRun:
             f"{d}: it holds no run (no {CONFIG}: it stopped before it started, or it is not a run "
             f"directory); start one there with out={d} overwrite=True"
         )
-    cfg = config_mod.override(config_mod.load(d / CONFIG), list(overrides))
+    cfg = config_mod.override(config_mod.load_saved(d / CONFIG), list(overrides))
     meta = read_meta(d)
     return SavedRun(d, cfg, int(meta["seed"]), meta)
 

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 from quadstep import __version__
 from quadstep import constants as C
 from quadstep.errors import Interrupted, RunError
-from quadstep.runs import checkpoint, progress, rundir
+from quadstep.runs import checkpoint, progress, rundir, until_success
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
@@ -52,6 +52,7 @@ def train(
     n_devices: int | None = None,
     log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
     argv: list[str] | None = None,
+    started: float | None = None,
 ) -> Run:
     """Evolve a gait with ``cfg`` and ``seed``, write the run directory ``out``, return the run.
 
@@ -70,6 +71,8 @@ def train(
       log: a ``progress.Reporter``, a mode for one ("auto", "bar", "lines", "quiet"),
         or any callable taking a line of text.
       argv: the command line recorded in run.json (default ``sys.argv``).
+      started: ``time.time()`` when the command began (default: this call): the
+        metrics' elapsed_s, and so the time to success, count from it.
 
     Returns:
       The finished ``Run`` (``quadstep.load(out)``).
@@ -80,11 +83,13 @@ def train(
     """
     from quadstep.runs.run import load
 
+    started = time.time() if started is None else started
     own_reporter = isinstance(log, str)
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
     out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints)
+        setup.started = started
         with contextlib.ExitStack() as held:
             if out.is_dir():  # held for the run's life; a new directory is locked once made
                 held.enter_context(rundir.lock(out))
@@ -105,10 +110,12 @@ def _run(s: _Setup, start: _Start, held: contextlib.ExitStack, resume: bool, plo
     mx, state = _initial(s, start)
     total = np.int32(s.cfg.ga.generations)
     at = int(state.generation)
-    block = _compile(s, mx, state, total, start, log) if at < s.cfg.ga.generations else None
+    to_go = at < s.cfg.ga.generations and not start.stopped
+    block = _compile(s, mx, state, total, start, log) if to_go else None
     _begin(s, start, held)
     if block is None:
-        log(f"resumed at generation {at}: every generation is done; finishing the run")
+        done = "it had stopped at success" if start.stopped else "every generation is done"
+        log(f"resumed at generation {at}: {done}; finishing the run")
         history, run_s = start.history, 0.0
     else:
         state, history, run_s = _evolve(s, start, mx, state, block, log)
@@ -131,6 +138,7 @@ class _Setup:
     keep: int
     cfg_dict: dict
     versions: dict
+    started: float = 0.0
 
 
 def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Setup:
@@ -167,12 +175,14 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
 @dataclass
 class _Start:
     """Where the run begins: its run.json, the checkpoint it resumes from (or None), the
-    metrics rows and best-so-far history so far, the fresh state of generation 0."""
+    metrics rows and best-so-far history so far, the fresh state of generation 0;
+    stopped: the checkpoint is of a run that had stopped at success (until_success)."""
 
     meta: dict
     ckpt: checkpoint.Checkpoint | None = None
     resumed: bool = False
     finished: bool = False
+    stopped: bool = False
     fresh: Any = field(default=None, repr=False)
     overwrite: bool = False
     metrics: list = field(default_factory=list, repr=False)
@@ -295,12 +305,14 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
             f"resume={s.out}: the run is at generation {ck.generation}, past ga.generations={total}; "
             "a run can be extended, not shortened below what it has done"
         )
-    done = ck is not None and ck.generation >= total
+    stopped = ck is not None and until_success.stopped(s.cfg, ck.metrics)
+    done = ck is not None and (ck.generation >= total or stopped)
     if meta.get("finished") and done and _summary_readable(s.out):
-        log(f"{s.out} holds a finished run (generation {ck.generation}); nothing to resume")
-        return _Start(meta, ck, resumed=True, finished=True)
+        how = ", stopped at success" if stopped else ""
+        log(f"{s.out} holds a finished run (generation {ck.generation}{how}); nothing to resume")
+        return _Start(meta, ck, resumed=True, finished=True, stopped=stopped)
     was = rundir.saved_generations(s.out)
-    if was != total:
+    if was != total and not stopped:
         log(f"{'extending' if total > was else 'shortening'} {s.out} from {was} to {total} generations")
         meta.setdefault("extended", []).append({"from": was, "to": total, "time": _now()})
     at = ck.generation if ck else 0
@@ -313,7 +325,7 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     else:
         history = rundir.read_history(s.out, before=at) if at else []
     metrics = list(ck.metrics) if ck else []
-    return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history)
+    return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history, stopped=stopped)
 
 
 def _summary_readable(out: Path) -> bool:
@@ -366,18 +378,32 @@ def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) 
     cfg, out = s.cfg, s.out
     total = np.int32(cfg.ga.generations)
     loop = _Loop(s, start.metrics, list(start.history), last_ckpt=int(state.generation))
+    check = until_success.SuccessCheck(s.world, cfg, s.seed) if cfg.ga.until_success else None
     with deferred_signals() as caught, open(out / rundir.METRICS, "a", newline="") as fh:
         writer = rundir.metrics_appender(fh)
         t_run = time.perf_counter()
         while int(state.generation) < cfg.ga.generations:
             t = time.perf_counter()
             state, m = block(mx, state, total)
-            loop.record(jax.device_get(m), time.perf_counter() - t, writer)
+            m = jax.device_get(m)
+            t_check = time.perf_counter()
+            rate = check(state) if check else None
+            loop.check_s += time.perf_counter() - t_check
+            loop.record(m, t_check - t, writer, rate)
             fh.flush()
-            loop.save(state, force=bool(caught))
+            succeeded = check is not None and check.succeeded(rate)
+            loop.save(state, force=bool(caught) or succeeded)
             loop.report(log)
             if caught:
                 raise Interrupted(out, int(state.generation), cfg.ga.generations, caught[0])
+            if succeeded:
+                log(
+                    f"stopping at success: a candidate succeeds from {rate:.0%} of the "
+                    f"{cfg.ga.champion_starts} validation starts after generation {int(state.generation) - 1} "
+                    f"({loop.metrics[-1]['elapsed_s']:.0f} s from the start)"
+                )
+                break
+    start.meta["check_s"] = round(start.meta.get("check_s", 0.0) + loop.check_s, 2)  # resumed: both parts
     return state, loop.history, time.perf_counter() - t_run
 
 
@@ -412,21 +438,33 @@ class _Loop:
         from quadstep.core import rollout
 
         self.s, self.metrics, self.history, self.last_ckpt = s, metrics, history, last_ckpt
+        # elapsed_s goes on from the last row a resumed run recorded (a killed part's rest is lost)
+        before = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
+        self.elapsed_before = before if isinstance(before, int | float) else 0.0
         self.steps_per_gen = s.cfg.ga.population * s.cfg.rollout.n_starts * rollout.n_steps(s.cfg)
         self.gen_walls: list[float] = []
+        self.check_s = 0.0  # seconds in the until_success checks (not in wall_s)
         self.n = 0
 
-    def record(self, m, wall: float, writer) -> None:
-        """Append the block's rows (metrics.csv, the history of best-so-far genomes)."""
+    def record(self, m, wall: float, writer, validation: float | None = None) -> None:
+        """Append the block's rows (metrics.csv, the history of best-so-far genomes);
+        validation: the block's validation success rate (its last row), if checked."""
         import numpy as np
 
         cfg = self.s.cfg
         self.n = n = min(cfg.ga.generations_per_call, cfg.ga.generations - int(m.generation[0]))
         per_gen = wall / n
         self.gen_walls.append(per_gen)
+        elapsed = self.elapsed_before + time.time() - self.s.started
         for j in range(n):
             row = m.row(j)
-            row.update(wall_s=round(per_gen, 4), env_steps_per_s=round(self.steps_per_gen / per_gen))
+            last = j == n - 1
+            row.update(
+                validation_success=round(validation, 4) if validation is not None and last else np.nan,
+                wall_s=round(per_gen, 4),
+                env_steps_per_s=round(self.steps_per_gen / per_gen),
+                elapsed_s=round(elapsed - (n - 1 - j) * per_gen, 2),
+            )
             writer.writerow(row)
             if row["best"] > (self.metrics[-1]["best_ever"] if self.metrics else -np.inf):
                 self.history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
@@ -461,6 +499,7 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
 
     cfg, out = s.cfg, s.out
     meta.setdefault("compile_s", 0.0)
+    meta.setdefault("check_s", 0.0)
     an = analysis.Analyser(s.world, cfg)
     log(
         f"choosing the champion: the best-so-far genomes and the last generation's best "
@@ -473,6 +512,7 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
     meta.update(
         run_s=round(run_s + (meta.get("run_s", 0.0) if resume else 0.0), 2),  # a resumed run: both parts
         generations=cfg.ga.generations,
+        generations_run=int(state.generation),
         median_env_steps_per_s=round(float(np.median([r["env_steps_per_s"] for r in metrics]))),
     )
     log.close()  # the bar ends here; what follows prints plain lines
@@ -484,9 +524,12 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
         an, s.seed, best, out, metrics if plots else None, video, engine=s.evolver.engine
     )
     summary["champion"] = champion
+    summary["until_success"] = _success_figures(cfg, metrics)
     if "error" in summary.get("video", {}):
         log(f"warning: {summary['video']['error']}")
-    summary["run"] = {k: meta[k] for k in ("compile_s", "run_s", "median_env_steps_per_s")}
+    summary["run"] = {
+        k: meta[k] for k in ("compile_s", "run_s", "check_s", "median_env_steps_per_s", "generations_run")
+    }
     rundir.write_summary(out, summary)
     meta["finished"] = _now()
     rundir.write_meta(out, meta)  # last: a run.json with "finished" marks a complete run
@@ -497,3 +540,19 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
         f"{h['successes']}/{h['starts']}, final distance {h['median_final_distance']:.2f} m "
         f"(started {s.world.start_distance:.2f} m); wrote {out}"
     )
+
+
+def _success_figures(cfg, metrics: list[dict]) -> dict[str, Any]:
+    """summary.json's "until_success": whether the run stopped at success, after which
+    generation (``success_generation``, a metrics row), when (``time_to_success_s``: that
+    row's elapsed_s, from the command's start) and at what validation success rate."""
+    on = bool(cfg.ga.until_success)
+    stopped = until_success.stopped(cfg, metrics)
+    last = metrics[-1] if metrics else {}
+    return {
+        "enabled": on,
+        "stopped": stopped,
+        "success_generation": int(last["generation"]) if stopped else None,
+        "time_to_success_s": float(last["elapsed_s"]) if stopped else None,
+        "validation_success": float(last["validation_success"]) if stopped else None,
+    }

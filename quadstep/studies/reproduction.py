@@ -125,7 +125,7 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
             )
         return "train"  # empty, or a run.json alone: killed before the run began
     try:
-        have = config_mod.to_dict(config_mod.load(d / rundir.CONFIG))
+        have = config_mod.to_dict(config_mod.load_saved(d / rundir.CONFIG))
     except (QuadstepError, AttributeError, TypeError) as e:  # a non-object JSON: AttributeError
         raise RunError(f"seed {seed}: {d}/{rundir.CONFIG} is unreadable ({e}); {retrain}") from None
     if not (d / rundir.RUN).is_file():

@@ -1,0 +1,80 @@
+"""Stopping at success (``ga.until_success``): each block's candidates judged on validation starts.
+
+After every compiled block the best-so-far genome and the last generation's best
+``ga.champion_candidates`` (``evolve.champion_candidates``, the genomes the champion is
+chosen from at the end) are run from the ``ga.champion_starts`` validation starts
+(``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
+judgement's), and the run stops once one of them succeeds (``success.episode_success``)
+from at least ``success.rate`` of them.  The final judgement, on the held-out starts, is
+unchanged: a run that stopped is judged as any other.
+
+The check runs on native MuJoCo (``native_rollout.NativeRollout``, every core) whatever
+engine trains: it needs no compilation, and each genome's result is computed once (a
+genome checked in an earlier block, such as an elite, is not run again).  Its results
+depend only on the genomes, so a resumed run stops where the uninterrupted one did.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from quadstep.core import evolve, success
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+    from quadstep.core.world import World
+
+
+class SuccessCheck:
+    """``check(state) -> float``: the highest validation success rate (0-1) among the state's
+    champion candidates.  Build once per run (it holds a native batch of
+    (1 + ga.champion_candidates) x ga.champion_starts episodes).
+
+    Args:
+      world, cfg: the run's world and config (``ga.champion_starts`` >= 1).
+      seed: the run's seed (its validation starts).
+    """
+
+    def __init__(self, world: World, cfg: Config, seed: int):
+        from quadstep.core import native_rollout
+
+        if cfg.ga.champion_starts < 1:
+            raise ValueError("ga.until_success needs validation starts: set ga.champion_starts >= 1")
+        self.cfg = cfg
+        self.n = 1 + cfg.ga.champion_candidates
+        self.starts = evolve.run_starts(world, cfg, seed, "validation")
+        self.engine = native_rollout.NativeRollout(world, cfg, self.n, cfg.ga.champion_starts)
+        self.seen: dict[bytes, float] = {}
+
+    def __call__(self, state: evolve.EvolveState) -> float:
+        genomes, _, _ = evolve.champion_candidates(state, self.cfg.ga.champion_candidates)
+        genomes = np.asarray(genomes, np.float32)
+        new = [g for g in _unique(genomes) if g.tobytes() not in self.seen]
+        if new:
+            batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
+            rates = success.episode_success(self.engine.run(batch, self.starts)).mean(axis=1)
+            for g, r in zip(new, rates, strict=False):
+                self.seen[g.tobytes()] = float(r)
+        return max(self.seen[g.tobytes()] for g in genomes)
+
+    def succeeded(self, rate: float) -> bool:
+        """Whether a validation success rate stops the run (``success.rate``)."""
+        return rate >= self.cfg.success.rate
+
+
+def _unique(genomes: np.ndarray) -> list[np.ndarray]:
+    out: dict[bytes, np.ndarray] = {}
+    for g in genomes:
+        out.setdefault(g.tobytes(), g)
+    return list(out.values())
+
+
+def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
+    """Whether a run with these metrics.csv rows stopped at success: until_success is on and
+    its last row's validation_success reached ``success.rate``."""
+    if not cfg.ga.until_success or not metrics:
+        return False
+    rate = metrics[-1].get("validation_success", "")
+    return isinstance(rate, int | float) and not np.isnan(rate) and rate >= cfg.success.rate

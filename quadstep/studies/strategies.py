@@ -1,0 +1,356 @@
+"""The strategy study: which evolution strategy (and setting) gets every seed to a gait soonest.
+
+Every run of the study is ``python -m quadstep.train`` with ``ga.until_success`` on, one
+subprocess each (its clock starts with the command, compile and imports included; the
+persistent compilation cache is the user's, warm after an arm's first run), and the same
+budget of env-steps (``BUDGET``: the default config's 90 generations of 128 genomes x 4
+starts x 1,500 steps), so an arm's ``ga.generations`` is that budget over its own
+population x starts x steps.  A run's outcome:
+
+  succeeded        its champion (best.npz) succeeds from >= ``success.rate`` of the
+                   held-out starts (summary.json; the MJX judgement, as every run)
+  time_to_success  the run's time_to_success_s when it stopped at a validation success
+                   and then passed the held-out judgement; its whole wall time when it
+                   ran to its budget and passed; none (censored) when it failed
+  false_stop       stopped at a validation success that the held-out starts refused
+
+Layout under ``out``: ``<arm>/config.json`` (the arm's resolved config), ``<arm>/seed<N>/``
+(a run directory, and ``outcome.json``: the figures above and the native-MuJoCo held-out
+success); ``search/<arm>-<i>/...`` the same for the parameter search.  A finished run is
+kept; an unfinished one is trained again from scratch (its clock must start with it).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from quadstep.errors import RunError
+from quadstep.runs import rundir
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+
+BUDGET = 90 * 128 * 4 * 1500
+"""Env-steps a run may take: the default config's (90 generations, 128 x 4 episodes of 1,500 steps)."""
+
+OUTCOME = "outcome.json"
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A strategy and its setting: dotted config updates over a base config.
+
+    name: the arm's directory.  about: one line for the table.  updates: dotted keys
+    (``Config.replace``).  base: a JSON config (relative to the repository) to start from
+    (default: the package's default).  search: settings (dotted updates over ``updates``)
+    that the parameter search tries; the study uses the best (``choose``).
+    """
+
+    name: str
+    about: str
+    updates: dict[str, Any] = field(default_factory=dict)
+    base: str | None = None
+    search: tuple[dict[str, Any], ...] = ()
+
+
+ARMS = (
+    Arm("default", "quadstep's default: elitist GA, 8 elites, worst of 4 starts, validation choice"),
+    Arm(
+        "paper_plain",
+        "the paper's plain GA: evosax SimpleGA (no elites), 1 start, mean fitness",
+        {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
+        base="experiments/paper_plain.json",
+    ),
+    Arm(
+        "cma_es",
+        "CMA-ES (evosax), worst of 4 starts",
+        {"ga.strategy": "cma_es"},
+        search=({"ga.mutation_std": 0.02}, {"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}),
+    ),
+    Arm(
+        "sep_cma_es",
+        "Sep-CMA-ES (evosax), worst of 4 starts",
+        {"ga.strategy": "sep_cma_es"},
+        search=({"ga.mutation_std": 0.02}, {"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}),
+    ),
+    Arm(
+        "open_es",
+        "OpenAI-ES (evosax) with optax Adam, worst of 4 starts",
+        {"ga.strategy": "open_es"},
+        search=(
+            {"ga.mutation_std": 0.05, "ga.learning_rate": 0.01},
+            {"ga.mutation_std": 0.05, "ga.learning_rate": 0.03},
+            {"ga.mutation_std": 0.1, "ga.learning_rate": 0.03},
+        ),
+    ),
+    Arm(
+        "snes",
+        "SNES (evosax), worst of 4 starts",
+        {"ga.strategy": "snes"},
+        search=({"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}, {"ga.mutation_std": 0.2}),
+    ),
+    Arm(
+        "pgpe",
+        "PGPE (evosax) with ClipUp, worst of 4 starts",
+        {"ga.strategy": "pgpe"},
+        search=(
+            {"ga.mutation_std": 0.05, "ga.learning_rate": 0.01},
+            {"ga.mutation_std": 0.1, "ga.learning_rate": 0.02},
+        ),
+    ),
+)
+"""The study's arms, in the table's order."""
+
+
+def arm(name: str) -> Arm:
+    """The arm called name (RunError naming the arms)."""
+    for a in ARMS:
+        if a.name == name:
+            return a
+    raise RunError(f"unknown arm {name!r}; the arms: {', '.join(a.name for a in ARMS)}")
+
+
+def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDGET) -> Config:
+    """The arm's config (with ``setting`` over its updates), until_success on, and as many
+    generations as ``budget`` env-steps buy at its population x starts x steps."""
+    from quadstep.core import config as config_mod
+    from quadstep.core import rollout
+
+    root = Path(__file__).resolve().parents[2]
+    cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
+    cfg = cfg.replace({**a.updates, **(setting or {}), "ga.until_success": True})
+    per_generation = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
+    cfg = cfg.replace(**{"ga.generations": max(1, budget // per_generation)})
+    config_mod.validate(cfg)
+    return cfg
+
+
+def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
+    """Train (or keep) one run of the study and return its outcome (``outcome``)."""
+    from quadstep.core import config as config_mod
+
+    run_dir = Path(run_dir)
+    if (run_dir / OUTCOME).is_file():
+        return json.loads((run_dir / OUTCOME).read_text())
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    cfg_file = run_dir.parent / "config.json"
+    if cfg_file.is_file() and config_mod.to_dict(config_mod.load(cfg_file)) != config_mod.to_dict(cfg):
+        raise RunError(f"{cfg_file} holds another config than this arm's; move {run_dir.parent} away")
+    config_mod.save(cfg, cfg_file)
+    cmd = [sys.executable, "-m", "quadstep.train", "--config", str(cfg_file), "--seed", str(seed),
+           "--out", str(run_dir), "--overwrite", "--no-video", "--no-plots", "-q"]  # fmt: skip
+    t0 = time.time()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.time() - t0
+    if p.returncode != 0:
+        raise RunError(f"{' '.join(cmd)} failed (exit {p.returncode}): {p.stderr.strip()[-400:]}")
+    out = outcome(run_dir, wall)
+    (run_dir / OUTCOME).write_text(json.dumps(out, indent=2) + "\n")
+    log(
+        f"{run_dir}: {'succeeded' if out['succeeded'] else 'failed'}"
+        f"{f' in {out["time_to_success_s"]:.0f} s' if out['time_to_success_s'] else ''} "
+        f"(held-out {out['heldout_mjx']:.0%} MJX, {out['heldout_native']:.0%} native; wall {wall:.0f} s)"
+    )
+    return out
+
+
+def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
+    """A finished run's figures: held-out success (MJX from summary.json, native MuJoCo
+    re-run here), the stop, the time to success (module docstring), best fitness."""
+    from quadstep.core import evolve, success
+    from quadstep.core import native as native_mod
+    from quadstep.runs.run import load
+
+    run = load(run_dir)
+    s = rundir.read_summary(run_dir)
+    starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
+    nat = native_mod.evaluate(run.world, run.cfg, run.best_genome, starts)
+    native_rate = float(success.episode_success(nat.summary).mean())
+    ok = bool(s["heldout"]["succeeded"])
+    stop = s.get("until_success", {})
+    t = stop.get("time_to_success_s") if stop.get("stopped") else wall_s
+    return {
+        "seed": run.seed,
+        "succeeded": ok,
+        "heldout_mjx": float(s["heldout"]["success_rate"]),
+        "heldout_native": native_rate,
+        "succeeded_native": native_rate >= run.cfg.success.rate,
+        "stopped": bool(stop.get("stopped")),
+        "false_stop": bool(stop.get("stopped")) and not ok,
+        "time_to_success_s": float(t) if ok else None,
+        "generations_run": int(run.meta.get("generations_run", len(run.metrics))),
+        "best_fitness": float(s["best_fitness"]),
+        "wall_s": round(wall_s, 2),
+    }
+
+
+def summarise(outcomes: Sequence[dict[str, Any]], rng_seed: int = 0) -> dict[str, Any]:
+    """An arm's figures over its seeds: success rates, the time to success (median and
+    quartiles over seeds, a failed seed counting as never; a bootstrap 95 % interval of
+    the median from 10,000 resamples of the seeds), false stops, best fitness."""
+    n = len(outcomes)
+    times = np.array(
+        [o["time_to_success_s"] if o["time_to_success_s"] is not None else np.inf for o in outcomes]
+    )
+    rng = np.random.default_rng(rng_seed)
+    boot = _quantile(rng.choice(times, (10_000, n)), 0.5, axis=1) if n else np.array([np.inf])
+    q = lambda a, p: float(_quantile(a, p)) if n else float("inf")  # noqa: E731
+    return {
+        "seeds": n,
+        "successes": int(sum(o["succeeded"] for o in outcomes)),
+        "successes_native": int(sum(o["succeeded_native"] for o in outcomes)),
+        "false_stops": int(sum(o["false_stop"] for o in outcomes)),
+        "median_s": q(times, 0.5),
+        "q25_s": q(times, 0.25),
+        "q75_s": q(times, 0.75),
+        "median_ci95_s": (float(_quantile(boot, 0.025)), float(_quantile(boot, 0.975))),
+        "worst_s": float(times.max()) if n else float("inf"),
+        "median_best_fitness": float(np.median([o["best_fitness"] for o in outcomes])) if n else float("nan"),
+    }
+
+
+def _quantile(a: np.ndarray, p: float, axis: int | None = None) -> np.ndarray:
+    """np.quantile where +inf (never) is a value: a quantile that falls beyond the finite
+    values, or between one and a never, is never."""
+    big = 1e300
+    finite_max = np.max(np.where(np.isfinite(a), a, -np.inf), axis=axis)
+    r = np.quantile(np.where(np.isfinite(a), a, big), p, axis=axis)
+    return np.where(r > finite_max, np.inf, r)
+
+
+def search_score(outcomes: Sequence[dict[str, Any]]) -> tuple[float, float, float]:
+    """How the parameter search ranks a setting, as a tuple to maximise: successes, then
+    the median time to success (fewer seconds better), then the median best fitness (what
+    tells settings apart when none succeeds within a short budget)."""
+    s = summarise(outcomes)
+    return (s["successes"], -s["median_s"], s["median_best_fitness"])
+
+
+def run_arm(
+    a: Arm, seeds: Sequence[int], out: Path, setting: dict[str, Any] | None = None, budget: int = BUDGET,
+    log=print,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Train (or keep) the arm's run of every seed under ``out`` (``out/seed<N>``); their outcomes."""
+    cfg = arm_config(a, setting, budget)
+    return [train_one(cfg, s, Path(out) / f"seed{s}", log) for s in seeds]
+
+
+SEARCH = "search"
+
+
+def search(arms: Sequence[Arm], seeds: Sequence[int], out: Path, budget: int, log=print) -> dict[str, Any]:
+    """The parameter search: every setting of each arm (``Arm.search``) on ``seeds`` with
+    ``budget`` env-steps a run; the best by ``search_score`` is the arm's chosen setting.
+    Writes and returns ``out/search/search.json``: per arm its settings, their figures
+    and the chosen index."""
+    path = Path(out) / SEARCH / "search.json"
+    found = json.loads(path.read_text()) if path.is_file() else {}
+    for a in arms:
+        if not a.search:
+            continue
+        rows = []
+        for i, setting in enumerate(a.search):
+            outs = run_arm(a, seeds, Path(out) / SEARCH / f"{a.name}-{i}", setting, budget, log)
+            rows.append({"setting": setting, "score": list(search_score(outs)), **summarise(outs)})
+        best = max(range(len(rows)), key=lambda i: tuple(rows[i]["score"]))
+        found[a.name] = {"seeds": list(seeds), "budget": budget, "settings": rows, "chosen": best}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(found, indent=2) + "\n")
+    return found
+
+
+def chosen_setting(out: Path, a: Arm) -> dict[str, Any]:
+    """The setting the search chose for the arm ({} for an arm without a search); RunError
+    when its search has not run (run it with --search first)."""
+    if not a.search:
+        return {}
+    path = Path(out) / SEARCH / "search.json"
+    found = json.loads(path.read_text()) if path.is_file() else {}
+    if a.name not in found:
+        raise RunError(f"arm {a.name}: no parameter search in {path}; run the study with --search first")
+    return found[a.name]["settings"][found[a.name]["chosen"]]["setting"]
+
+
+def outcomes(out: Path, a: Arm) -> list[dict[str, Any]]:
+    """The finished runs' outcomes of an arm under out (seed order)."""
+    files = sorted((Path(out) / a.name).glob(f"seed*/{OUTCOME}"), key=lambda p: int(p.parent.name[4:]))
+    return [json.loads(f.read_text()) for f in files]
+
+
+def _s(v: float) -> str:
+    return "never" if not np.isfinite(v) else f"{v:.0f}"
+
+
+def table(out: Path, arms: Sequence[Arm]) -> str:
+    """The study's table (markdown): one row per arm with finished runs."""
+    lines = [
+        "| arm | setting | seeds | success (MJX) | success (native) | false stops | time to success, "
+        "median [95 % CI] (s) | quartiles (s) | worst (s) | best fitness (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in arms:
+        outs = outcomes(out, a)
+        if not outs:
+            continue
+        s = summarise(outs)
+        try:
+            setting = {**a.updates, **chosen_setting(out, a)}
+        except RunError:
+            setting = a.updates
+        shown = ", ".join(f"{k}={v}" for k, v in setting.items() if k != "ga.champion_starts") or "defaults"
+        lo, hi = s["median_ci95_s"]
+        lines.append(
+            f"| {a.name} | {shown} | {s['seeds']} | {s['successes']}/{s['seeds']} | "
+            f"{s['successes_native']}/{s['seeds']} | {s['false_stops']} | {_s(s['median_s'])} "
+            f"[{_s(lo)}, {_s(hi)}] | {_s(s['q25_s'])}–{_s(s['q75_s'])} | {_s(s['worst_s'])} | "
+            f"{s['median_best_fitness']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
+    """Fraction of seeds with a successful gait against wall time, one curve per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    t_max = 60.0
+    for a in arms:
+        outs = outcomes(out, a)
+        if not outs:
+            continue
+        t = np.sort([o["time_to_success_s"] for o in outs if o["time_to_success_s"] is not None])
+        t_max = max(t_max, float(np.max([o["wall_s"] for o in outs])))
+        frac = np.arange(1, len(t) + 1) / len(outs)
+        ax.step(np.r_[0, t], np.r_[0, frac], where="post", label=f"{a.name} ({len(outs)} seeds)")
+    ax.set_xlim(0, t_max * 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("wall time from the command's start (s, 2 CPU cores)")
+    ax.set_ylabel("fraction of seeds with a successful gait")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def report(out: Path, arms: Sequence[Arm]) -> str:
+    """Write out/strategies.md (the table) and out/strategies.png (the plot); the table."""
+    out = Path(out)
+    text = table(out, arms)
+    (out / "strategies.md").write_text(text)
+    plot(out, arms, out / "strategies.png")
+    summary = {a.name: summarise(outcomes(out, a)) for a in arms if outcomes(out, a)}
+    (out / "strategies.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return text

@@ -1,0 +1,94 @@
+"""The strategy study: arms, budgets, the ES settings reaching evosax, the figures over seeds."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadstep.core import config, evolve
+from quadstep.errors import RunError
+from quadstep.studies import strategies as st
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_every_arm_makes_a_valid_config_of_the_same_budget():
+    from quadstep.core import rollout
+
+    for a in st.ARMS:
+        for setting in a.search or ({},):
+            cfg = st.arm_config(a, setting)
+            assert cfg.ga.until_success and cfg.ga.champion_starts >= 1
+            per_gen = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
+            assert st.BUDGET - per_gen < cfg.ga.generations * per_gen <= st.BUDGET
+    assert st.arm_config(st.arm("default")).ga.generations == config.default_config().ga.generations
+    plain = st.arm_config(st.arm("paper_plain"))
+    assert plain.ga.strategy == "simple_ga" and plain.rollout.n_starts == 1 and plain.ga.generations == 360
+    with pytest.raises(RunError, match="unknown arm 'cmaes'.*cma_es"):
+        st.arm("cmaes")
+
+
+@pytest.mark.parametrize("name", ["open_es", "pgpe", "snes", "cma_es", "sep_cma_es"])
+def test_an_es_samples_at_the_configured_std(name):
+    """ga.mutation_std reaches the strategy: the first samples spread by it around the mean
+    (evosax's own defaults, std 1.0, are twenty times the scale of these genomes)."""
+    cfg = config.default_config().replace(
+        **{"ga.strategy": name, "ga.population": 64, "ga.mutation_std": 0.05}
+    )
+    s, p = evolve.make_strategy(cfg.ga, cfg.ann.n_genes)
+    mean = jnp.zeros(cfg.ann.n_genes)
+    state = s.init(jax.random.key(0), mean, p)
+    asked, _ = s.ask(jax.random.key(1), state, p)
+    assert asked.shape == (64, cfg.ann.n_genes)
+    assert float(jnp.std(asked - mean)) == pytest.approx(0.05, rel=0.2)
+
+
+def _outcome(seed, t, ok=True, stopped=True):
+    return {
+        "seed": seed, "succeeded": ok, "succeeded_native": ok, "stopped": stopped,
+        "false_stop": stopped and not ok, "time_to_success_s": t if ok else None,
+        "best_fitness": 100.0 + seed, "wall_s": (t or 500.0) + 20, "heldout_mjx": 0.9 if ok else 0.1,
+        "heldout_native": 0.9 if ok else 0.1, "generations_run": 10,
+    }  # fmt: skip
+
+
+def test_the_figures_over_seeds_count_a_failed_seed_as_never():
+    outs = [_outcome(0, 100.0), _outcome(1, 200.0), _outcome(2, 300.0), _outcome(3, None, ok=False)]
+    s = st.summarise(outs)
+    assert (s["seeds"], s["successes"], s["false_stops"]) == (4, 3, 1)
+    assert s["median_s"] == 250.0 and s["worst_s"] == np.inf
+    lo, hi = s["median_ci95_s"]
+    assert 100.0 <= lo <= 250.0 <= hi
+    assert st.search_score(outs) == (3, -250.0, 101.5)
+
+
+def test_the_report_tabulates_and_plots_what_ran(tmp_path):
+    for i, t in enumerate([90.0, 150.0]):
+        d = tmp_path / "default" / f"seed{i}"
+        d.mkdir(parents=True)
+        (d / st.OUTCOME).write_text(json.dumps(_outcome(i, t)))
+    text = st.report(tmp_path, st.ARMS)
+    assert "| default | defaults | 2 | 2/2 | 2/2 | 0 | 120 [90, 150] | 105–135 | 150 | 100 |" in text
+    assert "cma_es" not in text  # nothing ran
+    assert (tmp_path / "strategies.png").stat().st_size > 0
+    assert json.loads((tmp_path / "strategies.json").read_text())["default"]["successes"] == 2
+
+
+def test_an_arm_without_its_search_is_refused(tmp_path):
+    with pytest.raises(RunError, match="--search first"):
+        st.chosen_setting(tmp_path, st.arm("cma_es"))
+    assert st.chosen_setting(tmp_path, st.arm("default")) == {}
+
+
+def test_the_command_has_help():
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "strategies.py"), "--help"],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 0 and "--search" in p.stdout and "paper_plain" in p.stdout

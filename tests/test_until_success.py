@@ -1,0 +1,166 @@
+"""Stopping at success (ga.until_success): the run stops once a candidate succeeds from the
+validation starts, records when, resumes as finished, and evolves exactly as a full run.
+
+The runs are real (native training, MJX final judgement) in an easy world where a few
+random genomes already reach the goal: a step of 0.05 x leg B at 0.31 m, the goal at 0.9 m,
+6 s episodes, success.rate 0.25 of 4 validation starts (as many as the held-out
+judgement's: one compiled MJX judgement serves both).
+"""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+from conftest import run_cli
+
+from quadstep.core import config
+from quadstep.errors import ConfigError
+from quadstep.runs import rundir, until_success
+
+EASY = [
+    "--population", "16",
+    "--set", "ga.generations_per_call=2",
+    "--set", "ga.elites=2",
+    "--set", "rollout.n_starts=2",
+    "--set", "rollout.episode_seconds=6.0",
+    "--set", "success.heldout_starts=4",
+    "--set", "ga.champion_starts=4",
+    "--set", "success.rate=0.25",
+    "--set", "world.step_x=0.31",
+    "--set", "world.goal_x=0.9",
+    "--set", "world.step_height_ratio=0.05",
+    "--seed", "3",
+    "--no-video",
+    "--no-plots",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def stopped(tmp_path_factory, cache_dir):
+    """A run of at most 8 generations that stops at success: (run_dir, CompletedProcess)."""
+    out = tmp_path_factory.mktemp("until") / "run"
+    p = run_cli("train", [*EASY, "--generations", "8", "--out", str(out)], cache_dir)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return out, p
+
+
+def test_the_run_stops_at_success_and_records_when(stopped):
+    out, p = stopped
+    rows = rundir.read_metrics(out)
+    assert "stopping at success" in p.stdout + p.stderr
+    assert len(rows) == 2  # the first block succeeds; 8 generations were allowed
+    assert math.isnan(rows[0]["validation_success"])  # checked at a block's end only
+    assert rows[1]["validation_success"] >= 0.25
+    assert 0 < rows[0]["elapsed_s"] <= rows[1]["elapsed_s"]
+    s = json.loads((out / rundir.SUMMARY).read_text())["until_success"]
+    assert s["stopped"] and s["enabled"]
+    assert s["success_generation"] == 1
+    assert s["time_to_success_s"] == rows[1]["elapsed_s"]
+    assert s["validation_success"] == rows[1]["validation_success"]
+    meta = rundir.read_meta(out)
+    assert meta["generations_run"] == 2 and meta["generations"] == 8
+    assert (out / "checkpoints" / "ckpt-000002.npz").is_file()
+
+
+def test_the_check_changes_no_generation(stopped):
+    """The check only reads the state: the same generations run without it (the compiled
+    block alone, in this process) give the stopped run's rows, bit for bit."""
+    import importlib
+
+    import jax
+
+    from quadstep.core import evolve
+    from quadstep.core import world as world_mod
+
+    train = importlib.import_module("quadstep.train")
+    cfg = train.resolve_config(train.build_parser().parse_args([*EASY, "--generations", "8"]))
+    ev = evolve.Evolver(world_mod.load(cfg.world), cfg, seed=3, engine="native")
+    state, rows = ev.init(), []
+    for _ in range(2):
+        state, m = ev.block(None, state, np.int32(8))
+        m = jax.device_get(m)
+        rows += [m.row(j) for j in range(len(m.generation))]
+    short = rundir.read_metrics(stopped[0])
+    skip = (*rundir.WALL_FIELDS, "validation_success")
+    assert [{k: v for k, v in r.items() if k not in skip} for r in short] == rows[:2]
+    assert len(rows) == 4  # and it would have gone on
+
+
+def test_a_run_stopped_at_success_resumes_as_finished(stopped, tmp_path, cache_dir):
+    """Killed after the success checkpoint, before its summary: --resume judges it and
+    evolves no further; resumed again, it says there is nothing to do."""
+    out = tmp_path / "run"
+    shutil.copytree(stopped[0], out)
+    (out / rundir.SUMMARY).unlink()
+    meta = rundir.read_meta(out)
+    meta.pop("finished")
+    rundir.write_meta(out, meta)
+    p = run_cli("train", ["--resume", str(out), "--no-video", "--no-plots"], cache_dir)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "stopped at success" in p.stdout + p.stderr
+    assert len(rundir.read_metrics(out)) == 2
+    assert json.loads((out / rundir.SUMMARY).read_text())["until_success"]["stopped"]
+    p = run_cli("train", ["--resume", str(out), "--generations", "20"], cache_dir)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "nothing to resume" in p.stdout + p.stderr
+    assert len(rundir.read_metrics(out)) == 2
+
+
+def test_the_check_runs_each_genome_once(tiny_world, tiny_cfg, tiny_evolver):
+    ev, _, _ = tiny_evolver
+    cfg = tiny_cfg.replace(**{"ga.champion_starts": 4})
+    check = until_success.SuccessCheck(tiny_world, cfg, seed=0)
+    state = ev.init()
+    rate = check(state)
+    seen = dict(check.seen)
+    assert 0.0 <= rate <= 1.0 and len(seen) >= 1
+    assert check(state) == rate and check.seen == seen  # nothing new: nothing run
+    assert not check.succeeded(rate) or rate >= cfg.success.rate
+
+
+def test_stopped_reads_the_last_row():
+    cfg = config.default_config()
+    assert until_success.stopped(cfg, [{"validation_success": float("nan")}, {"validation_success": 0.9}])
+    assert not until_success.stopped(cfg, [{"validation_success": 0.5}])
+    assert not until_success.stopped(cfg, [{"validation_success": ""}])
+    assert not until_success.stopped(cfg, [])
+    off = cfg.replace(**{"ga.until_success": False})
+    assert not until_success.stopped(off, [{"validation_success": 0.9}])
+
+
+def test_until_success_needs_validation_starts():
+    cfg = config.default_config().replace(**{"ga.champion_starts": 0})
+    with pytest.raises(ConfigError, match="ga.champion_starts >= 1, or ga.until_success=false"):
+        config.validate(cfg)
+    config.validate(cfg.replace(**{"ga.until_success": False}))
+
+
+def test_a_saved_config_without_the_field_ran_every_generation(tmp_path):
+    """A run's config.json from before until_success existed ran every generation; a
+    --config file without it takes today's default."""
+    d = config.to_dict(config.default_config())
+    del d["ga"]["until_success"]
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(d))
+    assert config.load_saved(path).ga.until_success is False
+    assert config.load(path).ga.until_success is True
+
+
+def test_the_flag_sets_the_field():
+    import importlib
+
+    train = importlib.import_module("quadstep.train")  # the module (quadstep.train is also the function)
+    p = train.build_parser()
+    assert train.resolve_config(p.parse_args(["--no-until-success"])).ga.until_success is False
+    assert train.resolve_config(p.parse_args(["--until-success"])).ga.until_success is True
+    assert train.resolve_config(p.parse_args([])).ga.until_success is True
+
+
+def test_paper_plain_runs_every_generation():
+    from pathlib import Path
+
+    cfg = config.load(Path(__file__).resolve().parent.parent / "experiments" / "paper_plain.json")
+    assert cfg.ga.until_success is False and cfg.ga.champion_starts == 0
+    assert np.isfinite(cfg.ga.mutation_std)
