@@ -3,7 +3,7 @@ validation starts, records when, resumes as finished, and evolves exactly as a f
 
 The runs are real (native training, MJX final judgement) in an easy world where a few
 random genomes already reach the goal: a step of 0.05 x leg B at 0.31 m, the goal at 0.9 m,
-6 s episodes, success.rate 0.25 of 4 validation starts (as many as the held-out
+6 s episodes, success.rate and ga.stop_rate 0.25 of 4 validation starts (as many as the held-out
 judgement's: one compiled MJX judgement serves both).
 """
 
@@ -28,6 +28,7 @@ EASY = [
     "--set", "success.heldout_starts=4",
     "--set", "ga.champion_starts=4",
     "--set", "success.rate=0.25",
+    "--set", "ga.stop_rate=0.25",
     "--set", "world.step_x=0.31",
     "--set", "world.goal_x=0.9",
     "--set", "world.step_height_ratio=0.05",
@@ -128,6 +129,13 @@ def test_stopped_reads_the_last_row():
     assert not until_success.stopped(cfg, [])
     off = cfg.replace(**{"ga.until_success": False})
     assert not until_success.stopped(off, [{"validation_success": 0.9}])
+
+
+def test_the_stop_rate_is_at_least_the_judgements():
+    cfg = config.default_config()
+    assert cfg.ga.stop_rate >= cfg.success.rate
+    with pytest.raises(ConfigError, match=r"ga.stop_rate=0.5 must be in \[success.rate=0.8, 1\]"):
+        config.validate(cfg.replace(**{"ga.stop_rate": 0.5}))
 
 
 def test_until_success_needs_validation_starts():

@@ -331,6 +331,11 @@ def validate(cfg: Config) -> None:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
     if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0:
         raise ConfigError("ga.champion_candidates and ga.champion_starts must be >= 0")
+    if not cfg.success.rate <= cfg.ga.stop_rate <= 1:
+        raise ConfigError(
+            f"ga.stop_rate={cfg.ga.stop_rate} must be in [success.rate={cfg.success.rate}, 1]: a run "
+            "stops at a validation success at least as high as the one it is judged by"
+        )
     if cfg.ga.until_success and cfg.ga.champion_starts < 1:
         raise ConfigError(
             "ga.until_success=true judges candidates on the validation starts: set "

@@ -66,8 +66,11 @@ class GAConfig:
       whose record is the maximum of many noisy scores, a winner's curse).
     champion_starts: validation starts of that final choice.
     until_success: after every block, judge the champion candidates on the validation
-      starts and stop the run once one succeeds from ``success.rate`` of them
+      starts and stop the run once one succeeds from ``stop_rate`` of them
       (``quadstep.runs.until_success``); ``generations`` is then the most it runs.
+    stop_rate: the validation success that stops the run, >= ``success.rate``: a gait
+      whose true rate is just ``success.rate`` passes 32 validation starts and then fails
+      32 held-out ones about as often as not.
     """
 
     strategy: str = "elitist_ga"
@@ -82,6 +85,7 @@ class GAConfig:
     champion_candidates: int = 8
     champion_starts: int = 32
     until_success: bool = True
+    stop_rate: float = 0.9
 
 
 @struct.dataclass

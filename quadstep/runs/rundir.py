@@ -102,12 +102,12 @@ METRIC_FIELDS = (
 )
 """metrics.csv's columns: ``evolve.GenMetrics`` (fitness E of the population, aggregated
 over starts as ``rollout.aggregate`` says); validation_success, on a block's last row when
-``ga.until_success`` is on (empty otherwise), the highest success rate of the champion
+``ga.until_success`` is on (NaN otherwise), the highest success rate of the champion
 candidates from the validation starts (``quadstep.runs.until_success``); the block's wall
 seconds per generation and env-steps/s; elapsed_s, the wall seconds from the command's
 start (compile included, every resumed part added) to the end of that generation.  The
 run's time to success is the elapsed_s of the row whose validation_success reached
-``success.rate`` (summary.json's time_to_success_s)."""
+``ga.stop_rate`` (summary.json's time_to_success_s)."""
 WALL_FIELDS = ("wall_s", "env_steps_per_s", "elapsed_s")
 """The metrics columns that depend on the machine, not on the run's config and seed."""
 

@@ -5,7 +5,9 @@ After every compiled block the best-so-far genome and the last generation's best
 chosen from at the end) are run from the ``ga.champion_starts`` validation starts
 (``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
 judgement's), and the run stops once one of them succeeds (``success.episode_success``)
-from at least ``success.rate`` of them.  The final judgement, on the held-out starts, is
+from at least ``ga.stop_rate`` of them (0.9: higher than ``success.rate``, 0.8, which
+the held-out judgement asks, because a gait that passes the validation starts just at
+0.8 fails the held-out ones about half the time).  The final judgement, on the held-out starts, is
 unchanged: a run that stopped is judged as any other.
 
 The check runs on native MuJoCo (``native_rollout.NativeRollout``, every core) whatever
@@ -60,8 +62,8 @@ class SuccessCheck:
         return max(self.seen[g.tobytes()] for g in genomes)
 
     def succeeded(self, rate: float) -> bool:
-        """Whether a validation success rate stops the run (``success.rate``)."""
-        return rate >= self.cfg.success.rate
+        """Whether a validation success rate stops the run (``ga.stop_rate``)."""
+        return rate >= self.cfg.ga.stop_rate
 
 
 def _unique(genomes: np.ndarray) -> list[np.ndarray]:
@@ -73,8 +75,8 @@ def _unique(genomes: np.ndarray) -> list[np.ndarray]:
 
 def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
     """Whether a run with these metrics.csv rows stopped at success: until_success is on and
-    its last row's validation_success reached ``success.rate``."""
+    its last row's validation_success reached ``ga.stop_rate``."""
     if not cfg.ga.until_success or not metrics:
         return False
     rate = metrics[-1].get("validation_success", "")
-    return isinstance(rate, int | float) and not np.isnan(rate) and rate >= cfg.success.rate
+    return isinstance(rate, int | float) and not np.isnan(rate) and rate >= cfg.ga.stop_rate

@@ -58,6 +58,7 @@ COLUMNS = (
     ("success_native", "success (native MuJoCo)"),
     ("succeeded", "≥ success.rate"),
     ("first_success_generation", "first success (generation)"),
+    ("time_to_success_s", "stopped at success (s)"),
     ("median_final_distance_m", "final distance (m, median)"),
     ("best_fitness", "best fitness E"),
     ("wall_s", "wall time (s)"),
@@ -280,6 +281,8 @@ def judge(run: Run, native: bool = True) -> Judgement:
         ratios = [plots.amplitude_ratio(t.qpos_joints[i], t.active[i]) for i in np.nonzero(ok)[0]]
         row["front_hind_j2_ratio"] = float(np.median(ratios))
     row["wall_s"] = recorded_wall(run.dir, run.meta)
+    # until_success: when the run stopped (validation success), from train()'s start
+    row["time_to_success_s"] = (run.summary or {}).get("until_success", {}).get("time_to_success_s")
     return Judgement(row, held)
 
 
@@ -328,6 +331,7 @@ def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
     n_ok = sum(bool(r["succeeded"]) for r in rows)
     firsts = [r["first_success_generation"] for r in rows if r["first_success_generation"] is not None]
     walls = [r["wall_s"] for r in rows if r.get("wall_s") is not None]
+    stops = [r["time_to_success_s"] for r in rows if r.get("time_to_success_s") is not None]
     lines += [
         "",
         f"**{n_ok} of {len(rows)} seeds succeed** (≥ {cfg.success.rate:.0%} of {cfg.success.heldout_starts} "
@@ -335,6 +339,11 @@ def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
         f"Median wall time per seed: {np.median(walls):.0f} s; "
         + (f"median first-success generation: {np.median(firsts):.0f}." if firsts else "no seed succeeded."),
     ]
+    if stops:
+        lines.append(
+            f"{len(stops)} of {len(rows)} runs stopped at a validated success (ga.until_success): median "
+            f"{np.median(stops):.0f} s, slowest {max(stops):.0f} s from the start of their training."
+        )
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
 

@@ -74,13 +74,13 @@ ARMS = (
         "cma_es",
         "CMA-ES (evosax), worst of 4 starts",
         {"ga.strategy": "cma_es"},
-        search=({"ga.mutation_std": 0.02}, {"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}),
+        search=({"ga.mutation_std": 0.03}, {"ga.mutation_std": 0.1}),
     ),
     Arm(
         "sep_cma_es",
         "Sep-CMA-ES (evosax), worst of 4 starts",
         {"ga.strategy": "sep_cma_es"},
-        search=({"ga.mutation_std": 0.02}, {"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}),
+        search=({"ga.mutation_std": 0.03}, {"ga.mutation_std": 0.1}),
     ),
     Arm(
         "open_es",
@@ -89,14 +89,13 @@ ARMS = (
         search=(
             {"ga.mutation_std": 0.05, "ga.learning_rate": 0.01},
             {"ga.mutation_std": 0.05, "ga.learning_rate": 0.03},
-            {"ga.mutation_std": 0.1, "ga.learning_rate": 0.03},
         ),
     ),
     Arm(
         "snes",
         "SNES (evosax), worst of 4 starts",
         {"ga.strategy": "snes"},
-        search=({"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.1}, {"ga.mutation_std": 0.2}),
+        search=({"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.15}),
     ),
     Arm(
         "pgpe",
