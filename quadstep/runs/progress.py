@@ -39,11 +39,14 @@ def fmt_time(s: float) -> str:
 
 
 def generation_line(row: dict, total: int, steps_per_s: float, left_s: float) -> str:
-    """The plain line for the last generation of a block (the ``lines`` mode)."""
+    """The plain line for the last generation of a block (the ``lines`` mode); with the
+    block's validation success when until_success checked it."""
+    v = row.get("validation_success")
+    checked = f"validation {v:4.0%}  " if isinstance(v, int | float) and v == v else ""
     return (
         f"gen {row['generation'] + 1:4d}/{total}  best {row['best']:8.1f}  "
         f"mean {row['mean']:7.1f}  best-ever {row['best_ever']:8.1f}  "
-        f"dist {row['best_final_distance']:.2f} m  "
+        f"dist {row['best_final_distance']:.2f} m  {checked}"
         f"{steps_per_s / 1000:6.1f}k steps/s  left {fmt_time(left_s)}"
     )
 
@@ -139,7 +142,7 @@ class Reporter:
             for row in rows:
                 step = int(row["generation"])
                 for k, v in row.items():
-                    if k != "generation" and isinstance(v, int | float):
+                    if k != "generation" and isinstance(v, int | float) and v == v:  # NaN: not checked
                         self._tb.add_scalar(_tb_tag(k), v, step)
         if not rows or self.mode == "quiet":
             return

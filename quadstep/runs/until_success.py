@@ -5,15 +5,19 @@ After every compiled block the best-so-far genome and the last generation's best
 chosen from at the end) are run from the ``ga.champion_starts`` validation starts
 (``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
 judgement's), and the run stops once one of them succeeds (``success.episode_success``)
-from at least ``ga.stop_rate`` of them (0.9: higher than ``success.rate``, 0.8, which
-the held-out judgement asks, because a gait that passes the validation starts just at
-0.8 fails the held-out ones about half the time).  The final judgement, on the held-out starts, is
-unchanged: a run that stopped is judged as any other.
+from at least ``ga.stop_rate`` of them in both engines (0.9: higher than
+``success.rate``, 0.8, which the held-out judgement asks, because a gait that passes the
+validation starts just at 0.8 fails the held-out ones about half the time).  The final
+judgement, on the held-out starts, is unchanged: a run that stopped is judged as any other.
 
-The check runs on native MuJoCo (``native_rollout.NativeRollout``, every core) whatever
-engine trains: it needs no compilation, and each genome's result is computed once (a
-genome checked in an earlier block, such as an elite, is not run again).  Its results
-depend only on the genomes, so a resumed run stops where the uninterrupted one did.
+Each candidate runs first on native MuJoCo (``native_rollout.NativeRollout``, every core,
+no compilation); one that reaches ``ga.stop_rate`` there runs again in MJX
+(``analysis.Analyser``, compiled on first use: the judgement's engine and shapes), and
+its rate is the lower of the two.  Both are needed: a gait evolved on one engine can be
+tuned to its last bits (the study's first stop succeeded from 91 % of the held-out starts
+natively and 72 % in MJX).  Each genome is checked once (an elite that survives blocks is
+not run again), and its result depends only on the genome, so a resumed run stops where
+the uninterrupted one did.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ if TYPE_CHECKING:
 
 class SuccessCheck:
     """``check(state) -> float``: the highest validation success rate (0-1) among the state's
-    champion candidates.  Build once per run (it holds a native batch of
+    champion candidates (a candidate's rate: native MuJoCo's, or the lower of native's
+    and MJX's where native reaches ``ga.stop_rate``).  Build once per run (it holds a native batch of
     (1 + ga.champion_candidates) x ga.champion_starts episodes).
 
     Args:
@@ -48,6 +53,8 @@ class SuccessCheck:
         self.n = 1 + cfg.ga.champion_candidates
         self.starts = evolve.run_starts(world, cfg, seed, "validation")
         self.engine = native_rollout.NativeRollout(world, cfg, self.n, cfg.ga.champion_starts)
+        self.world = world
+        self.analyser = None  # MJX, built when a candidate first passes natively
         self.seen: dict[bytes, float] = {}
 
     def __call__(self, state: evolve.EvolveState) -> float:
@@ -58,8 +65,15 @@ class SuccessCheck:
             batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
             rates = success.episode_success(self.engine.run(batch, self.starts)).mean(axis=1)
             for g, r in zip(new, rates, strict=False):
-                self.seen[g.tobytes()] = float(r)
+                self.seen[g.tobytes()] = min(float(r), self._mjx(g)) if self.succeeded(r) else float(r)
         return max(self.seen[g.tobytes()] for g in genomes)
+
+    def _mjx(self, genome: np.ndarray) -> float:
+        from quadstep.core import analysis
+
+        if self.analyser is None:
+            self.analyser = analysis.Analyser(self.world, self.cfg)
+        return float(self.analyser.evaluate(genome, self.starts).success.mean())
 
     def succeeded(self, rate: float) -> bool:
         """Whether a validation success rate stops the run (``ga.stop_rate``)."""

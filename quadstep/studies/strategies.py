@@ -70,6 +70,17 @@ ARMS = (
         {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
         base="experiments/paper_plain.json",
     ),
+    Arm("no_elites", "ablation: the default without elites (ga.elites=0)", {"ga.elites": 0}),
+    Arm(
+        "mean_of_4",
+        "ablation: the default scored by the mean of its 4 starts, not the worst",
+        {"rollout.aggregate": "mean"},
+    ),
+    Arm(
+        "one_start",
+        "ablation: the default scored from 1 start a generation (4 x the generations)",
+        {"rollout.n_starts": 1},
+    ),
     Arm(
         "cma_es",
         "CMA-ES (evosax), worst of 4 starts",
@@ -107,7 +118,9 @@ ARMS = (
         ),
     ),
 )
-"""The study's arms, in the table's order."""
+"""The study's arms, in the table's order: the default, the paper's plain GA, one ablation
+per change of ours that keeps the stop (the champion's validation choice cannot be
+ablated while the stop uses the same validation starts), and evosax's strategies."""
 
 
 def arm(name: str) -> Arm:
