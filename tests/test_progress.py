@@ -38,6 +38,11 @@ def test_lines_mode_prints_a_line_per_block():
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("gen    5/50") and "26.1k steps/s" in lines[0] and "left 11m01s" in lines[0]
     assert lines[1] == "a message" and len(lines) == 2
+    assert "validation" not in lines[0]  # until_success off, or not checked (NaN)
+    assert "validation" not in progress.generation_line(
+        dict(ROW, validation_success=float("nan")), 50, 1.0, 1.0
+    )
+    assert "validation  72%" in progress.generation_line(dict(ROW, validation_success=0.72), 50, 1.0, 1.0)
 
 
 def test_bar_shows_progress_speed_and_eta_and_keeps_messages_above_it(monkeypatch):

@@ -92,3 +92,17 @@ def test_the_command_has_help():
         text=True,
     )
     assert p.returncode == 0 and "--search" in p.stdout and "paper_plain" in p.stdout
+
+
+def test_an_es_mean_is_a_champion_candidate(tiny_world, tiny_cfg):
+    """A distribution-based strategy never scores its mean; the champion's choice and the
+    stop still consider it (its training fitness NaN until the choice scores it)."""
+    cfg = tiny_cfg.replace(**{"ga.strategy": "snes"})
+    state = evolve.Evolver(tiny_world, cfg, seed=0, engine="native").init()
+    assert len(evolve.champion_candidates(state, 2)[0]) == 1  # the mean is the best-so-far, the prior
+    state = state._replace(strategy=state.strategy.replace(mean=state.strategy.mean + 0.01))
+    genomes, fits, gens = evolve.champion_candidates(state, 2)
+    np.testing.assert_array_equal(genomes[-1], np.asarray(state.strategy.mean))
+    assert np.isnan(fits[-1]) and not np.isnan(fits[:-1]).any() and gens[-1] == -1
+    ga_state = evolve.Evolver(tiny_world, tiny_cfg, seed=0, engine="native").init()
+    assert not np.isnan(evolve.champion_candidates(ga_state, 2)[1]).any()  # a GA has no mean

@@ -68,9 +68,9 @@ class GAConfig:
     until_success: after every block, judge the champion candidates on the validation
       starts and stop the run once one succeeds from ``stop_rate`` of them
       (``quadstep.runs.until_success``); ``generations`` is then the most it runs.
-    stop_rate: the validation success that stops the run, >= ``success.rate``: a gait
-      whose true rate is just ``success.rate`` passes 32 validation starts and then fails
-      32 held-out ones about as often as not.
+    stop_rate: the validation success that stops the run, >= ``success.rate`` (0.85:
+      28 of 32 starts): a gait whose true rate is just ``success.rate`` passes 32
+      validation starts and then fails 32 held-out ones about as often as not.
     """
 
     strategy: str = "elitist_ga"
@@ -85,7 +85,7 @@ class GAConfig:
     champion_candidates: int = 8
     champion_starts: int = 32
     until_success: bool = True
-    stop_rate: float = 0.9
+    stop_rate: float = 0.85
 
 
 @struct.dataclass
@@ -284,10 +284,12 @@ def run_keys(seed: int) -> Keys:
 
 
 def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The genomes the champion is chosen from: the best-so-far genome and the n
-    best of the last generation (population-based strategies keep it in their state).
+    """The genomes the champion is chosen from: the best-so-far genome, the n best of
+    the last generation (population-based strategies keep it in their state) and, for a
+    distribution-based strategy (an ES), its mean, which it never scored itself.
 
-    Returns numpy (genomes (C, G), their training fitness E (C,), generation (C,)).
+    Returns numpy (genomes (C, G), their training fitness E (C,; NaN for the mean),
+    generation (C,)).
     The last generation's genomes were scored from that generation's starts; an
     elite that survives many generations has been re-scored from new starts each
     time, so its last score is no luckier than any other.
@@ -304,6 +306,16 @@ def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndar
                 g.append(pop[i])
                 f.append(float(fit[i]))
                 gen.append(int(state.generation) - 1)
+    mean = np.asarray(getattr(st, "mean", np.nan), np.float32)
+    if (
+        n > 0
+        and mean.shape == g[0].shape
+        and np.isfinite(mean).all()
+        and not any(np.array_equal(mean, x) for x in g)
+    ):
+        g.append(mean)
+        f.append(np.nan)
+        gen.append(int(state.generation) - 1)
     return np.stack(g), np.array(f, np.float32), np.array(gen, np.int32)
 
 

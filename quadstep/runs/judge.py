@@ -39,11 +39,17 @@ def choose_champion(
     Returns a dict: best (a ``rundir.Best``: genome (G,), its training fitness and
     generation, validation_fitness), and the figures of the choice (JSON-able).
     """
+    import jax.numpy as jnp
     import numpy as np
 
-    from quadstep.core import evolve
+    from quadstep.core import evolve, rollout
 
     genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
+    means = set(np.flatnonzero(np.isnan(fits)).tolist())
+    for i in means:  # an ES's mean: scored (in MJX) from its generation's starts
+        starts = evolve.run_starts(an.world, cfg, seed, "training", int(gens[i]))
+        per_start = an.evaluate(genomes[i], starts).summary.fitness
+        fits[i] = float(rollout.aggregate(cfg, jnp.asarray(per_start)[None])[0])
     n_last = len(genomes)
     # newest first: a record broken later was scored higher, and ties go to the first
     earlier = [h for h in reversed(list(history)) if not any(np.array_equal(h[1], g) for g in genomes)]
@@ -66,6 +72,8 @@ def choose_champion(
         "validation_success": float(ok[i]),
         "chosen_from": "best so far"
         if i == 0
+        else "the strategy's mean"
+        if i in means
         else (
             f"last generation's rank {i}" if i < n_last else f"the best so far at generation {int(gens[i])}"
         ),
