@@ -5,7 +5,7 @@ After every compiled block the best-so-far genome and the last generation's best
 chosen from at the end) are run from the ``ga.champion_starts`` validation starts
 (``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
 judgement's), and the run stops once one of them succeeds (``success.episode_success``)
-from at least ``ga.stop_rate`` of them in both engines (0.9: higher than
+from at least ``ga.stop_rate`` of them in both engines (0.85: higher than
 ``success.rate``, 0.8, which the held-out judgement asks, because a gait that passes the
 validation starts just at 0.8 fails the held-out ones about half the time).  The final
 judgement, on the held-out starts, is unchanged: a run that stopped is judged as any other.
