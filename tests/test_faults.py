@@ -246,8 +246,11 @@ def test_a_stop_that_lands_in_a_finalizer_is_raised_again():
 
 
 def tiny(generations: int) -> list[str]:
-    """The CLI arguments of a tiny run (tiny_cfg's shapes, so compiled once per session)."""
+    """The CLI arguments of a tiny run (tiny_cfg's shapes, so compiled once per session),
+    without the success check (tests/test_until_success.py covers its stop and resume; here
+    it would only add its native episodes to each of the many runs)."""
     return [
+        "--no-until-success",
         "--population", "8",
         "--generations", str(generations),
         "--set", "ga.generations_per_call=2",

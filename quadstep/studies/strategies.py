@@ -10,8 +10,9 @@ population x starts x steps.  A run's outcome:
   succeeded        its champion (best.npz) succeeds from >= ``success.rate`` of the
                    held-out starts (summary.json; the MJX judgement, as every run)
   time_to_success  the run's time_to_success_s when it stopped at a validation success
-                   and then passed the held-out judgement; its whole wall time when it
-                   ran to its budget and passed; none (censored) when it failed
+                   and then passed the held-out judgement; the elapsed_s of its last
+                   generation when it ran to its budget and passed; none (censored) when
+                   it failed (both from the command's start, before the final judgement)
   false_stop       stopped at a validation success that the held-out starts refused
 
 Layout under ``out``: ``<arm>/config.json`` (the arm's resolved config), ``<arm>/seed<N>/``
@@ -189,7 +190,7 @@ def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
     native_rate = float(success.episode_success(nat.summary).mean())
     ok = bool(s["heldout"]["succeeded"])
     stop = s.get("until_success", {})
-    t = stop.get("time_to_success_s") if stop.get("stopped") else wall_s
+    t = stop.get("time_to_success_s") if stop.get("stopped") else run.metrics[-1]["elapsed_s"]
     return {
         "seed": run.seed,
         "succeeded": ok,
