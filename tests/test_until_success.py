@@ -3,8 +3,8 @@ validation starts, records when, resumes as finished, and evolves exactly as a f
 
 The runs are real (native training, MJX final judgement) in an easy world where a few
 random genomes already reach the goal: a step of 0.05 x leg B at 0.31 m, the goal at 0.9 m,
-6 s episodes, success.rate and ga.stop_rate 0.25 of 4 validation starts (as many as the held-out
-judgement's: one compiled MJX judgement serves both).
+6 s episodes, success.rate and ga.stop_rate 0.25 of 4 validation and 4 confirmation starts (as
+many as the held-out judgement's: one compiled MJX judgement serves all three).
 """
 
 import json
@@ -29,6 +29,7 @@ EASY = [
     "--set", "ga.champion_starts=4",
     "--set", "success.rate=0.25",
     "--set", "ga.stop_rate=0.25",
+    "--set", "ga.confirm_starts=4",
     "--set", "world.step_x=0.31",
     "--set", "world.goal_x=0.9",
     "--set", "world.step_height_ratio=0.05",
@@ -60,6 +61,8 @@ def test_the_run_stops_at_success_and_records_when(stopped):
     assert s["success_generation"] == 1
     assert s["time_to_success_s"] == rows[1]["elapsed_s"]
     assert s["validation_success"] == rows[1]["validation_success"]
+    champion = json.loads((out / rundir.SUMMARY).read_text())["champion"]
+    assert champion["confirmation_success"] >= 0.25  # judged with a genome that passed both sets
     meta = rundir.read_meta(out)
     assert meta["generations_run"] == 2 and meta["generations"] == 8
     assert (out / "checkpoints" / "ckpt-000002.npz").is_file()
@@ -111,14 +114,14 @@ def test_a_run_stopped_at_success_resumes_as_finished(stopped, tmp_path, cache_d
 
 def test_the_check_runs_each_genome_once(tiny_world, tiny_cfg, tiny_evolver):
     ev, _, _ = tiny_evolver
-    cfg = tiny_cfg.replace(**{"ga.champion_starts": 4})
+    cfg = tiny_cfg.replace(**{"ga.champion_starts": 4, "ga.confirm_starts": 4})
     check = until_success.SuccessCheck(tiny_world, cfg, seed=0)
     state = ev.init()
     rate = check(state)
     seen = dict(check.seen)
     assert 0.0 <= rate <= 1.0 and len(seen) >= 1
     assert check(state) == rate and check.seen == seen  # nothing new: nothing run
-    assert not check.succeeded(rate) or rate >= cfg.success.rate
+    assert not until_success.reached(cfg, rate) or rate >= cfg.success.rate
 
 
 def test_stopped_reads_the_last_row():
@@ -149,11 +152,27 @@ def test_a_saved_config_without_the_field_ran_every_generation(tmp_path):
     """A run's config.json from before until_success existed ran every generation; a
     --config file without it takes today's default."""
     d = config.to_dict(config.default_config())
-    del d["ga"]["until_success"]
+    del d["ga"]["until_success"], d["ga"]["confirm_starts"]
     path = tmp_path / "config.json"
     path.write_text(json.dumps(d))
-    assert config.load_saved(path).ga.until_success is False
-    assert config.load(path).ga.until_success is True
+    old = config.load_saved(path)
+    assert old.ga.until_success is False and old.ga.confirm_starts == 0
+    assert config.load(path).ga.until_success is True and config.load(path).ga.confirm_starts == 32
+
+
+def test_the_confirmation_starts_are_their_own(tiny_world, tiny_cfg):
+    """The confirmation starts are drawn from their own key: not the validation starts, not
+    the held-out ones, and the same for the same seed (a resumed run checks what it did)."""
+    from quadstep.core import evolve
+
+    cfg = tiny_cfg.replace(**{"ga.champion_starts": 4, "ga.confirm_starts": 4, "success.heldout_starts": 4})
+    sets = {w: np.asarray(evolve.run_starts(tiny_world, cfg, 5, w).qpos) for w in ("validation", "heldout")}
+    conf = np.asarray(evolve.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
+    assert conf.shape == sets["validation"].shape
+    assert all(not np.allclose(conf, q) for q in sets.values())
+    np.testing.assert_array_equal(
+        conf, np.asarray(evolve.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
+    )
 
 
 def test_the_flag_sets_the_field():

@@ -46,7 +46,9 @@ class Analyser:
         from quadstep._mjx import mjx
 
         self.world, self.cfg = world, cfg
-        self.n = n or max(cfg.success.heldout_starts, cfg.rollout.n_starts, cfg.ga.champion_starts)
+        self.n = n or max(
+            cfg.success.heldout_starts, cfg.rollout.n_starts, cfg.ga.champion_starts, cfg.ga.confirm_starts
+        )
         self.mx = mjx.put_model(world.model)
         one = rollout.make_rollout(world, cfg, record=True)
         self._run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))

@@ -246,9 +246,10 @@ def load(path: str | Path) -> Config:
     return from_dict(d)
 
 
-ADDED_LATER = {"ga.until_success": False}
+ADDED_LATER = {"ga.until_success": False, "ga.confirm_starts": 0}
 """Fields added after runs were first saved, with the value that means what a run's
-config.json without them ran (it ran every generation): ``load_saved`` fills them in."""
+config.json without them ran (every generation; no confirmation starts): ``load_saved``
+fills them in."""
 
 
 def load_saved(path: str | Path) -> Config:
@@ -329,8 +330,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"unknown strategy {ga.strategy!r}.{hint} Valid: {', '.join(STRATEGIES)}")
     if cfg.success.heldout_starts < 1 or not 0 < cfg.success.rate <= 1:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
-    if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0:
-        raise ConfigError("ga.champion_candidates and ga.champion_starts must be >= 0")
+    if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0 or cfg.ga.confirm_starts < 0:
+        raise ConfigError("ga.champion_candidates, ga.champion_starts and ga.confirm_starts must be >= 0")
     if not cfg.success.rate <= cfg.ga.stop_rate <= 1:
         raise ConfigError(
             f"ga.stop_rate={cfg.ga.stop_rate} must be in [success.rate={cfg.success.rate}, 1]: a run "

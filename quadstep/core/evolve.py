@@ -68,9 +68,14 @@ class GAConfig:
     until_success: after every block, judge the champion candidates on the validation
       starts and stop the run once one succeeds from ``stop_rate`` of them
       (``quadstep.runs.until_success``); ``generations`` is then the most it runs.
-    stop_rate: the validation success that stops the run, >= ``success.rate`` (0.85:
-      28 of 32 starts): a gait whose true rate is just ``success.rate`` passes 32
-      validation starts and then fails 32 held-out ones about as often as not.
+    stop_rate: the validation success that stops the run, >= ``success.rate`` (0.8:
+      26 of 32 starts, what the held-out judgement asks).
+    confirm_starts: a candidate that reaches ``stop_rate`` from the validation starts
+      stops the run only if it reaches it again from this many confirmation starts
+      (their own key): the best of many candidates on one set of starts is a winner's
+      curse, and a second, independent set measures the one chosen without it.  The
+      final choice of the champion prefers a candidate that passes both (0: no
+      confirmation).
     """
 
     strategy: str = "elitist_ga"
@@ -85,7 +90,8 @@ class GAConfig:
     champion_candidates: int = 8
     champion_starts: int = 32
     until_success: bool = True
-    stop_rate: float = 0.85
+    stop_rate: float = 0.8
+    confirm_starts: int = 32
 
 
 @struct.dataclass
@@ -325,10 +331,13 @@ def generation_keys(keys: Keys, generation: int | jax.Array) -> tuple[jax.Array,
     return k_ask, k_starts, k_tell
 
 
-START_SETS = ("training", "heldout", "validation")
+START_SETS = ("training", "heldout", "validation", "confirmation")
 """The start sets of a run, each from its own key: "training" (a generation's
 ``rollout.n_starts``), "heldout" (``success.heldout_starts``, the judgement's),
-"validation" (``ga.champion_starts``, the champion's choice)."""
+"validation" (``ga.champion_starts``, the champion's choice and the stop at success),
+"confirmation" (``ga.confirm_starts``, a second check of a candidate that passed
+validation; its key is folded from the validation key, so that the run's four keys,
+and every run made before it existed, stay as they were)."""
 
 
 def run_starts(
@@ -347,6 +356,10 @@ def run_starts(
         return rollout.sample_starts(world, cfg, keys.heldout, cfg.success.heldout_starts)
     if which == "validation":
         return rollout.sample_starts(world, cfg, keys.validation, cfg.ga.champion_starts)
+    if which == "confirmation":
+        return rollout.sample_starts(
+            world, cfg, jax.random.fold_in(keys.validation, 1), cfg.ga.confirm_starts
+        )
     raise ValueError(f"start set {which!r}: choose one of {', '.join(START_SETS)}")
 
 

@@ -29,7 +29,10 @@ def choose_champion(
     best_history.npz holds them) and the last generation's best
     ``ga.champion_candidates``, the one that succeeds from the most of
     ``ga.champion_starts`` validation starts (``Keys.validation``: neither training's
-    nor the held-out judgement's), ties broken by its mean fitness from them.
+    nor the held-out judgement's), ties broken by its mean fitness from them; a candidate
+    that also reaches ``ga.stop_rate`` from the ``ga.confirm_starts`` confirmation starts
+    (run only for those that reach it from the validation starts) comes before any that
+    does not, so a run that stopped at success is judged with a genome that stopped it.
 
     Training fitness comes from a few starts and its top is a winner's curse (a
     chaotic gait that was lucky on them), and a later record can be a worse gait
@@ -64,12 +67,14 @@ def choose_champion(
     evs = [an.evaluate(g, starts) for g in genomes]
     val = np.array([float(np.mean(ev.summary.fitness)) for ev in evs])
     ok = np.array([float(np.mean(ev.success)) for ev in evs])
-    i = int(np.lexsort((-val, -ok))[0])
+    conf = _confirmation(an, cfg, seed, genomes, ok)
+    i = int(np.lexsort((-val, -ok, -(conf >= cfg.ga.stop_rate).astype(int)))[0])
     best = rundir.Best(genomes[i], float(fits[i]), int(gens[i]), float(val[i]))
     return {
         **_figures(best),
         "best": best,
         "validation_success": float(ok[i]),
+        "confirmation_success": float(conf[i]),
         "chosen_from": "best so far"
         if i == 0
         else "the strategy's mean"
@@ -83,10 +88,29 @@ def choose_champion(
                 "generation": int(g),
                 "validation_fitness": float(v),
                 "validation_success": float(o),
+                "confirmation_success": float(c),
             }
-            for f, g, v, o in zip(fits, gens, val, ok, strict=True)
+            for f, g, v, o, c in zip(fits, gens, val, ok, conf, strict=True)
         ],
     }
+
+
+def _confirmation(an: Analyser, cfg: Config, seed: int, genomes: Any, ok: Any) -> Any:
+    """(C,) success from the ``ga.confirm_starts`` confirmation starts of each candidate
+    whose validation success ``ok`` (C,) reached ``ga.stop_rate`` (NaN for the rest, and
+    for all without confirmation starts): the choice prefers one that passes both, as the
+    stop at success does (``quadstep.runs.until_success``)."""
+    import numpy as np
+
+    from quadstep.core import evolve
+
+    conf = np.full(len(genomes), np.nan)
+    passed = np.flatnonzero(ok >= cfg.ga.stop_rate) if cfg.ga.confirm_starts else []
+    if len(passed):
+        starts = evolve.run_starts(an.world, cfg, seed, "confirmation")
+        for j in passed:
+            conf[j] = float(np.mean(an.evaluate(genomes[j], starts).success))
+    return conf
 
 
 def _figures(best: rundir.Best) -> dict[str, Any]:

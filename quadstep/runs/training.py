@@ -391,15 +391,18 @@ def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) 
             loop.check_s += time.perf_counter() - t_check
             loop.record(m, t_check - t, writer, rate)
             fh.flush()
-            succeeded = check is not None and check.succeeded(rate)
+            succeeded = check is not None and until_success.reached(cfg, rate)
             loop.save(state, force=bool(caught) or succeeded)
             loop.report(log)
             if caught:
                 raise Interrupted(out, int(state.generation), cfg.ga.generations, caught[0])
             if succeeded:
+                sets = f"{cfg.ga.champion_starts} validation" + (
+                    f" and {cfg.ga.confirm_starts} confirmation" if cfg.ga.confirm_starts else ""
+                )
                 log(
-                    f"stopping at success: a candidate succeeds from {rate:.0%} of the "
-                    f"{cfg.ga.champion_starts} validation starts after generation {int(state.generation) - 1} "
+                    f"stopping at success: a candidate succeeds from at least {rate:.0%} of the "
+                    f"{sets} starts after generation {int(state.generation) - 1} "
                     f"({loop.metrics[-1]['elapsed_s']:.0f} s from the start)"
                 )
                 break

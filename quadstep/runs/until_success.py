@@ -5,19 +5,27 @@ After every compiled block the best-so-far genome and the last generation's best
 chosen from at the end) are run from the ``ga.champion_starts`` validation starts
 (``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
 judgement's), and the run stops once one of them succeeds (``success.episode_success``)
-from at least ``ga.stop_rate`` of them in both engines (0.85: higher than
-``success.rate``, 0.8, which the held-out judgement asks, because a gait that passes the
-validation starts just at 0.8 fails the held-out ones about half the time).  The final
-judgement, on the held-out starts, is unchanged: a run that stopped is judged as any other.
+from at least ``ga.stop_rate`` of them in both engines and then again from the
+``ga.confirm_starts`` confirmation starts, in both engines.  The final judgement, on the
+held-out starts, is unchanged: a run that stopped is judged as any other.
 
-Each candidate runs first on native MuJoCo (``native_rollout.NativeRollout``, every core,
-no compilation); one that reaches ``ga.stop_rate`` there runs again in MJX
-(``analysis.Analyser``, compiled on first use: the judgement's engine and shapes), and
-its rate is the lower of the two.  Both are needed: a gait evolved on one engine can be
-tuned to its last bits (the study's first stop succeeded from 91 % of the held-out starts
-natively and 72 % in MJX).  Each genome is checked once (an elite that survives blocks is
-not run again), and its result depends only on the genome, so a resumed run stops where
-the uninterrupted one did.
+Why each stage:
+- Native MuJoCo first (``native_rollout.NativeRollout``, every core, no compilation),
+  then, for a candidate that passes there, MJX (``analysis.Analyser``, compiled on first
+  use: the judgement's engine and shapes): a gait evolved on one engine can be tuned to
+  its last bits (the study's first stop succeeded from 91 % of the held-out starts
+  natively and 72 % in MJX).
+- The confirmation starts: the best of nine candidates, checked every block, on one set
+  of 32 starts, is a winner's curse (seed 4 of the study passed 29 of 32 validation
+  starts and 25 of 32 held-out ones); a second set, looked at only for the candidate that
+  passed the first, measures it without that bias, so the stop can ask what the
+  judgement asks (``success.rate``) instead of a margin above it that made three of
+  eight seeds run all their generations with a gait in hand.
+
+A candidate's rate is the lowest of those it was run to (a stage is run only if the ones
+before it passed).  Each genome is checked once (an elite that survives blocks is not run
+again), and its result depends only on the genome, so a resumed run stops where the
+uninterrupted one did.
 """
 
 from __future__ import annotations
@@ -34,14 +42,15 @@ if TYPE_CHECKING:
 
 
 class SuccessCheck:
-    """``check(state) -> float``: the highest validation success rate (0-1) among the state's
-    champion candidates (a candidate's rate: native MuJoCo's, or the lower of native's
-    and MJX's where native reaches ``ga.stop_rate``).  Build once per run (it holds a native batch of
-    (1 + ga.champion_candidates) x ga.champion_starts episodes).
+    """``check(state) -> float``: the highest check rate (0-1) among the state's champion
+    candidates; a candidate's rate is the lowest of its success rates from the validation
+    starts (native, then MJX) and the confirmation starts (native, then MJX), each stage
+    run only where the ones before it reached ``ga.stop_rate``.  Build once per run (it
+    holds a native batch of (1 + ga.champion_candidates) x ga.champion_starts episodes).
 
     Args:
       world, cfg: the run's world and config (``ga.champion_starts`` >= 1).
-      seed: the run's seed (its validation starts).
+      seed: the run's seed (its validation and confirmation starts).
     """
 
     def __init__(self, world: World, cfg: Config, seed: int):
@@ -49,11 +58,14 @@ class SuccessCheck:
 
         if cfg.ga.champion_starts < 1:
             raise ValueError("ga.until_success needs validation starts: set ga.champion_starts >= 1")
-        self.cfg = cfg
+        self.world, self.cfg = world, cfg
         self.n = 1 + cfg.ga.champion_candidates
         self.starts = evolve.run_starts(world, cfg, seed, "validation")
+        self.confirmation = (
+            evolve.run_starts(world, cfg, seed, "confirmation") if cfg.ga.confirm_starts else None
+        )
         self.engine = native_rollout.NativeRollout(world, cfg, self.n, cfg.ga.champion_starts)
-        self.world = world
+        self.confirm_engine = None  # native, 1 x ga.confirm_starts, built on first use
         self.analyser = None  # MJX, built when a candidate first passes natively
         self.seen: dict[bytes, float] = {}
 
@@ -65,19 +77,43 @@ class SuccessCheck:
             batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
             rates = success.episode_success(self.engine.run(batch, self.starts)).mean(axis=1)
             for g, r in zip(new, rates, strict=False):
-                self.seen[g.tobytes()] = min(float(r), self._mjx(g)) if self.succeeded(r) else float(r)
+                self.seen[g.tobytes()] = self._later_stages(g, float(r))
         return max(self.seen[g.tobytes()] for g in genomes)
 
-    def _mjx(self, genome: np.ndarray) -> float:
+    def _later_stages(self, genome: np.ndarray, rate: float) -> float:
+        """The candidate's rate after the stages that follow native validation's ``rate``."""
+        stages = [lambda: self._mjx(genome, self.starts)]
+        if self.confirmation is not None:
+            stages += [
+                lambda: self._native_confirmation(genome),
+                lambda: self._mjx(genome, self.confirmation),
+            ]
+        for stage in stages:
+            if not reached(self.cfg, rate):
+                break
+            rate = min(rate, stage())
+        return rate
+
+    def _mjx(self, genome: np.ndarray, starts: Any) -> float:
         from quadstep.core import analysis
 
         if self.analyser is None:
             self.analyser = analysis.Analyser(self.world, self.cfg)
-        return float(self.analyser.evaluate(genome, self.starts).success.mean())
+        return float(self.analyser.evaluate(genome, starts).success.mean())
 
-    def succeeded(self, rate: float) -> bool:
-        """Whether a validation success rate stops the run (``ga.stop_rate``)."""
-        return rate >= self.cfg.ga.stop_rate
+    def _native_confirmation(self, genome: np.ndarray) -> float:
+        from quadstep.core import native_rollout
+
+        if self.confirm_engine is None:
+            self.confirm_engine = native_rollout.NativeRollout(
+                self.world, self.cfg, 1, self.cfg.ga.confirm_starts
+            )
+        return float(success.episode_success(self.confirm_engine.run(genome[None], self.confirmation)).mean())
+
+
+def reached(cfg: Config, rate: float) -> bool:
+    """Whether a check rate (0-1) stops the run: it reaches ``ga.stop_rate``."""
+    return rate >= cfg.ga.stop_rate
 
 
 def _unique(genomes: np.ndarray) -> list[np.ndarray]:
@@ -89,8 +125,8 @@ def _unique(genomes: np.ndarray) -> list[np.ndarray]:
 
 def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
     """Whether a run with these metrics.csv rows stopped at success: until_success is on and
-    its last row's validation_success reached ``ga.stop_rate``."""
+    its last row's validation_success (the block's check rate) reached ``ga.stop_rate``."""
     if not cfg.ga.until_success or not metrics:
         return False
     rate = metrics[-1].get("validation_success", "")
-    return isinstance(rate, int | float) and not np.isnan(rate) and rate >= cfg.ga.stop_rate
+    return isinstance(rate, int | float) and not np.isnan(rate) and reached(cfg, rate)
