@@ -88,8 +88,7 @@ def train(
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
     out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
-        setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints)
-        setup.started = started
+        setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints, started)
         with contextlib.ExitStack() as held:
             if out.is_dir():  # held for the run's life; a new directory is locked once made
                 held.enter_context(rundir.lock(out))
@@ -138,10 +137,10 @@ class _Setup:
     keep: int
     cfg_dict: dict
     versions: dict
-    started: float = 0.0
+    started: float  # time.time() when the command began (elapsed_s counts from it)
 
 
-def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Setup:
+def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started: float) -> _Setup:
     from quadstep.core import config as config_mod
     from quadstep.core import evolve, rollout
     from quadstep.core import world as world_mod
@@ -168,7 +167,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep) -> _Set
     every = checkpoint_every or cfg.ga.generations_per_call
     return _Setup(
         cfg, seed, out, world, evolver, batch, replicated, n_dev, every, keep,
-        config_mod.to_dict(cfg), rundir.versions(),
+        config_mod.to_dict(cfg), rundir.versions(), started,
     )  # fmt: skip
 
 
