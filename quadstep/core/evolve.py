@@ -68,8 +68,11 @@ class GAConfig:
     until_success: after every block, judge the champion candidates on the validation
       starts and stop the run once one succeeds from ``stop_rate`` of them
       (``quadstep.runs.until_success``); ``generations`` is then the most it runs.
-    stop_rate: the validation success that stops the run, >= ``success.rate`` (0.8:
-      26 of 32 starts, what the held-out judgement asks).
+    stop_rate: the success from the validation starts, and then from the confirmation
+      starts, in both engines, that stops the run; >= ``success.rate`` (0.875: 28 of 32
+      starts; at the judgement's 26 of 32 two of ten seeds stopped with gaits that then
+      failed it, and replayed on traced runs 28 / 28 was the fastest rule without a false
+      stop: ``docs/strategies.md``).
     confirm_starts: a candidate that reaches ``stop_rate`` from the validation starts
       stops the run only if it reaches it again from this many confirmation starts
       (their own key): the best of many candidates on one set of starts is a winner's
@@ -90,7 +93,7 @@ class GAConfig:
     champion_candidates: int = 8
     champion_starts: int = 32
     until_success: bool = True
-    stop_rate: float = 0.8
+    stop_rate: float = 0.875
     confirm_starts: int = 32
 
 

@@ -18,9 +18,10 @@ Why each stage:
 - The confirmation starts: the best of nine candidates, checked every block, on one set
   of 32 starts, is a winner's curse (seed 4 of the study passed 29 of 32 validation
   starts and 25 of 32 held-out ones); a second set, looked at only for the candidate that
-  passed the first, measures it without that bias, so the stop can ask what the
-  judgement asks (``success.rate``) instead of a margin above it that made three of
-  eight seeds run all their generations with a gait in hand.
+  passed the first, measures it with less of that bias.  Both sets ask ``ga.stop_rate``
+  (28 of 32), above the judgement's 26: a gait whose true rate is near 80 % passes a set
+  of 32 starts about half the time, and at 26 / 26 two of the study's ten seeds stopped
+  with such a gait (``docs/strategies.md``, with the replay of other rules on traced runs).
 
 A candidate's rate is the lowest of those it was run to (a stage is run only if the ones
 before it passed).  Each genome is checked once (an elite that survives blocks is not run

@@ -226,7 +226,10 @@ def table(traces: list[dict[str, Any]], rules: tuple[Rule, ...] = GRID) -> str:
 
 def per_seed(traces: list[dict[str, Any]], rule: Rule) -> str:
     """A markdown table of one rule's replay, seed by seed."""
-    lines = ["| seed | stopped at generation | time (s) | held-out MJX | native |", "|---|---|---|---|---|"]
+    lines = [
+        "| seed | stopped after generation | time (s) | held-out MJX | native |",
+        "|---|---|---|---|---|",
+    ]
     for tr in traces:
         r = replay(tr, rule)
         h = r["heldout"]
