@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from quadstep.runs import rundir
+from quadstep.runs import rundir, until_success
 
 if TYPE_CHECKING:
     from quadstep.core.analysis import Analyser, Evaluation
@@ -68,7 +68,8 @@ def choose_champion(
     val = np.array([float(np.mean(ev.summary.fitness)) for ev in evs])
     ok = np.array([float(np.mean(ev.success)) for ev in evs])
     conf = _confirmation(an, cfg, seed, genomes, ok)
-    i = int(np.lexsort((-val, -ok, -(conf >= cfg.ga.stop_rate).astype(int)))[0])
+    confirmed = until_success.reached(cfg, conf).astype(int)  # the stop's own test (NaN: not run)
+    i = int(np.lexsort((-val, -ok, -confirmed))[0])
     best = rundir.Best(genomes[i], float(fits[i]), int(gens[i]), float(val[i]))
     return {
         **_figures(best),
@@ -105,7 +106,7 @@ def _confirmation(an: Analyser, cfg: Config, seed: int, genomes: Any, ok: Any) -
     from quadstep.core import evolve
 
     conf = np.full(len(genomes), np.nan)
-    passed = np.flatnonzero(ok >= cfg.ga.stop_rate) if cfg.ga.confirm_starts else []
+    passed = np.flatnonzero(until_success.reached(cfg, ok)) if cfg.ga.confirm_starts else []
     if len(passed):
         starts = evolve.run_starts(an.world, cfg, seed, "confirmation")
         for j in passed:

@@ -112,8 +112,9 @@ class SuccessCheck:
         return float(success.episode_success(self.confirm_engine.run(genome[None], self.confirmation)).mean())
 
 
-def reached(cfg: Config, rate: float) -> bool:
-    """Whether a check rate (0-1) stops the run: it reaches ``ga.stop_rate``."""
+def reached(cfg: Config, rate: Any) -> Any:
+    """Whether a check rate (0-1; a float, or an array of them elementwise) stops the run:
+    it reaches ``ga.stop_rate`` (NaN never does)."""
     return rate >= cfg.ga.stop_rate
 
 
