@@ -68,9 +68,10 @@ def test_the_run_stops_at_success_and_records_when(stopped):
     assert (out / "checkpoints" / "ckpt-000002.npz").is_file()
 
 
-def test_the_check_changes_no_generation(stopped):
-    """The check only reads the state: the same generations run without it (the compiled
-    block alone, in this process) give the stopped run's rows, bit for bit."""
+@pytest.fixture(scope="module")
+def unstopped_rows():
+    """The stopped run's first 4 generations run without the check (the compiled block
+    alone, in this process): metrics rows, wall-clock columns aside."""
     import importlib
 
     import jax
@@ -86,10 +87,36 @@ def test_the_check_changes_no_generation(stopped):
         state, m = ev.block(None, state, np.int32(8))
         m = jax.device_get(m)
         rows += [m.row(j) for j in range(len(m.generation))]
-    short = rundir.read_metrics(stopped[0])
+    return rows
+
+
+def _evolved(rows):
     skip = (*rundir.WALL_FIELDS, "validation_success")
-    assert [{k: v for k, v in r.items() if k not in skip} for r in short] == rows[:2]
-    assert len(rows) == 4  # and it would have gone on
+    return [{k: v for k, v in r.items() if k not in skip} for r in rows]
+
+
+def test_the_check_changes_no_generation(stopped, unstopped_rows):
+    """The check only reads the state: the same generations run without it give the stopped
+    run's rows, bit for bit."""
+    assert _evolved(rundir.read_metrics(stopped[0])) == unstopped_rows[:2]
+    assert len(unstopped_rows) == 4  # and it would have gone on
+
+
+def test_a_stopped_run_continues_past_its_stop(stopped, unstopped_rows, tmp_path, cache_dir):
+    """--resume with --no-until-success continues a run that stopped at success (a false
+    stop, say) to ga.generations, bit for bit as the run would have gone on without the
+    stop; config.json and run.json record the change."""
+    out = tmp_path / "run"
+    shutil.copytree(stopped[0], out)
+    p = run_cli("train", ["--resume", str(out), "--no-until-success", "--no-video", "--no-plots"], cache_dir)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "past its stop at success (generation 2)" in p.stdout + p.stderr
+    rows = rundir.read_metrics(out)
+    assert len(rows) == 8 and _evolved(rows)[:4] == unstopped_rows
+    assert not config.load(out / "config.json").ga.until_success
+    (resumed,) = rundir.read_meta(out)["resumes"]
+    assert resumed["changed"] == ["ga.until_success: true != false"]
+    assert not json.loads((out / rundir.SUMMARY).read_text())["until_success"]["stopped"]
 
 
 def test_a_run_stopped_at_success_resumes_as_finished(stopped, tmp_path, cache_dir):

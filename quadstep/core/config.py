@@ -356,6 +356,16 @@ how many follow (every generation's keys come from the seed and its index), so
 ``--resume RUN --generations N`` extends a run to N, bit for bit as if it had
 been started with N."""
 
+STOP_FIELDS = ("ga.until_success", "ga.stop_rate", "ga.confirm_starts")
+"""Config keys of the stop at success, which a resumed run may change too: they decide when
+a run ends and which candidate the end chooses, never what a generation does (the check
+only reads the state), so ``--resume RUN --no-until-success`` (or a higher
+``ga.stop_rate``) continues a run that stopped, bit for bit as a run that had not stopped
+would have gone on."""
+
+RESUMABLE = (*EXTENSIBLE, *STOP_FIELDS)
+"""Every config key a resumed run may change (``EXTENSIBLE`` and ``STOP_FIELDS``)."""
+
 
 def digest(cfg_dict: dict[str, Any]) -> str:
     """sha256 of a config dict's canonical JSON (sorted keys): same config, same digest."""

@@ -253,7 +253,7 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
             "resume it with those (uv sync --frozen at that commit) or start a new run"
         )
     if meta.get("config_hash") != config.digest(cfg_dict) and (
-        diff := config.diff(meta.get("config", {}), cfg_dict, ignore=config.EXTENSIBLE)
+        diff := config.diff(meta.get("config", {}), cfg_dict, ignore=config.RESUMABLE)
     ):
         shown = "; ".join(diff[:5]) + (f"; ... ({len(diff)} keys)" if len(diff) > 5 else "")
         raise CheckpointError(

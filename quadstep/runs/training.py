@@ -175,7 +175,8 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started
 class _Start:
     """Where the run begins: its run.json, the checkpoint it resumes from (or None), the
     metrics rows and best-so-far history so far, the fresh state of generation 0;
-    stopped: the checkpoint is of a run that had stopped at success (until_success)."""
+    stopped: the checkpoint is of a run that had stopped at success (until_success);
+    config_changed: the resume changes config.json (``config.RESUMABLE`` keys)."""
 
     meta: dict
     ckpt: checkpoint.Checkpoint | None = None
@@ -184,6 +185,7 @@ class _Start:
     stopped: bool = False
     fresh: Any = field(default=None, repr=False)
     overwrite: bool = False
+    config_changed: bool = False
     metrics: list = field(default_factory=list, repr=False)
     history: list = field(default_factory=list, repr=False)
 
@@ -257,7 +259,7 @@ def _begin(s: _Setup, start: _Start, held: contextlib.ExitStack) -> None:
         held.enter_context(rundir.lock(s.out))
     if start.resumed:
         rundir.remove_temporaries(s.out)
-        if rundir.saved_generations(s.out) != s.cfg.ga.generations:
+        if start.config_changed:
             rundir.write_config(s.out, s.cfg_dict)
     else:
         rundir.check_target(s.out, start.overwrite)  # again, now that the directory is ours
@@ -274,14 +276,17 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
 
     saved = rundir.open_run(s.out)
     # rollout.engine is compared as resolved, below: "auto" and the engine it stands for agree
-    ignore = (*config_mod.EXTENSIBLE, "rollout.engine")
-    diff = config_mod.diff(config_mod.to_dict(saved.cfg), s.cfg_dict, ignore=ignore)
+    ignore = (*config_mod.RESUMABLE, "rollout.engine")
+    was_cfg = config_mod.to_dict(saved.cfg)
+    diff = config_mod.diff(was_cfg, s.cfg_dict, ignore=ignore)
     if diff:
         raise RunError(
             f"resume={s.out}: these settings differ from the run's config.json (run != given): "
-            f"{'; '.join(diff[:5])}; drop them to resume (only ga.generations may change: it extends "
-            "the run), or start a new run in another out="
+            f"{'; '.join(diff[:5])}; drop them to resume (only ga.generations, which extends the run, "
+            f"and the stop at success's {', '.join(config_mod.STOP_FIELDS)} may change), or start a "
+            "new run in another out="
         )
+    changed = config_mod.diff(was_cfg, s.cfg_dict, ignore=("rollout.engine",))
     if saved.seed != s.seed:
         raise RunError(f"resume={s.out}: the run has seed {saved.seed}, not {s.seed}; drop seed=")
     meta, total = saved.meta, s.cfg.ga.generations
@@ -310,13 +315,15 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
         how = ", stopped at success" if stopped else ""
         log(f"{s.out} holds a finished run (generation {ck.generation}{how}); nothing to resume")
         return _Start(meta, ck, resumed=True, finished=True, stopped=stopped)
+    if ck is not None and not stopped and until_success.stopped(saved.cfg, ck.metrics):
+        log(f"continuing {s.out} past its stop at success (generation {ck.generation})")
     was = rundir.saved_generations(s.out)
     if was != total and not stopped:
         log(f"{'extending' if total > was else 'shortening'} {s.out} from {was} to {total} generations")
         meta.setdefault("extended", []).append({"from": was, "to": total, "time": _now()})
     at = ck.generation if ck else 0
     meta.setdefault("resumes", []).append(
-        {"generation": at, "argv": argv, "devices": meta.get("devices"), "time": _now()}
+        {"generation": at, "argv": argv, "devices": meta.get("devices"), "time": _now(), "changed": changed}
     )
     meta.pop("finished", None)
     if ck is not None and ck.history is not None:
@@ -324,7 +331,8 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
     else:
         history = rundir.read_history(s.out, before=at) if at else []
     metrics = list(ck.metrics) if ck else []
-    return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history, stopped=stopped)
+    return _Start(meta, ck, resumed=True, fresh=fresh, metrics=metrics, history=history, stopped=stopped,
+                  config_changed=bool(changed))  # fmt: skip
 
 
 def _summary_readable(out: Path) -> bool:

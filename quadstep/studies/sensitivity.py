@@ -1,0 +1,153 @@
+"""How sure is a verdict: a champion's success from a start set when only the last bits change.
+
+An episode of 1,500 steps is a chaotic function of its inputs.  The two native code
+paths (``core.native``: the controller in JAX, one jitted call per step; and
+``core.native_rollout``: the same equations in NumPy) run the same float64 physics and a
+float32 controller that differs only in rounding: their first controls differ by one or
+two float32 ulps (about 6e-8), their states by 1e-8 m after the first step, and on a
+marginal gait some episodes then end differently after a thousand steps.  So a success
+count from K starts has a spread that no choice of starts removes; a bar such as 28 of
+32 is only as sharp as that spread.
+
+``spread`` measures it: R replicates of one genome, replicate 0 as it is and each other
+with independent noise of ``eps`` added to every weight (1e-7 by default: float32's
+rounding of a weight of order 1, half a million times below the GA's mutation step of
+0.05), every replicate from the same starts in the native training engine.  The starts
+on which the replicates disagree are the chaotic ones; the range of the success counts
+is the verdict's floor.  ``paths`` gives one genome's per-start success in each code
+path (and MJX's float32 physics, if asked).
+
+    python experiments/sensitivity.py runs/strategies_875/default/seed*   # (see --help)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import jax
+
+    from quadstep.core.config import Config
+    from quadstep.core.rollout import Start
+    from quadstep.core.world import World
+
+EPS = 1e-7
+"""Default noise (absolute, per weight) of the perturbed replicates."""
+
+
+class Spread(NamedTuple):
+    """R replicates of one genome from the same K starts.
+
+    success: (R, K) bool, replicate 0 the genome itself.  counts: (R,) successes per
+    replicate.  chaotic: (K,) bool, the starts whose outcome differs between replicates.
+    fitness: (R, K) float32, eq 9 per episode.
+    """
+
+    success: np.ndarray
+    counts: np.ndarray
+    chaotic: np.ndarray
+    fitness: np.ndarray
+
+
+def spread(
+    key: jax.Array,
+    world: World,
+    cfg: Config,
+    genome: np.ndarray,
+    starts: Start,
+    replicates: int = 8,
+    eps: float = EPS,
+) -> Spread:
+    """Per-start success of ``replicates`` copies of ``genome`` (n_genes,), all but the
+    first with N(0, eps^2) noise on every weight (drawn from ``key``), from ``starts``
+    (K starts) in the native engine (``native_rollout.NativeRollout``: one batch of R x K
+    episodes, each as it would run alone)."""
+    import jax
+
+    from quadstep.core import native_rollout, success
+
+    if replicates < 1:
+        raise ValueError(f"replicates={replicates}: need at least 1 (the genome itself)")
+    if not eps >= 0:
+        raise ValueError(f"eps={eps}: the perturbation's size must be >= 0")
+    g = np.asarray(genome, np.float32)
+    if g.shape != (cfg.ann.n_genes,):
+        raise ValueError(f"genome of shape {g.shape}: pass one genome ({cfg.ann.n_genes},)")
+    noise = np.asarray(jax.random.normal(key, (replicates - 1, g.size)), np.float32) * np.float32(eps)
+    genomes = np.concatenate([g[None], g[None] + noise])
+    k = int(np.shape(starts.qpos)[0])
+    summary = native_rollout.NativeRollout(world, cfg, replicates, k).run(genomes, starts)
+    ok = success.episode_success(summary)
+    return Spread(ok, ok.sum(axis=1), (ok != ok[:1]).any(axis=0), np.asarray(summary.fitness))
+
+
+def paths(
+    world: World, cfg: Config, genome: np.ndarray, starts: Start, mjx: bool = False
+) -> dict[str, np.ndarray]:
+    """One genome's per-start success (K,) bool in each code path: "numpy" (the native
+    training engine, the stop's check), "jax" (``core.native``: the native judgement of the
+    studies and of the reproduction) and, with ``mjx``, "mjx" (the held-out judgement)."""
+    from quadstep.core import native, native_rollout, success
+
+    g = np.asarray(genome, np.float32)
+    k = int(np.shape(starts.qpos)[0])
+    one = native_rollout.NativeRollout(world, cfg, 1, k).run(g[None], starts)
+    out = {
+        "numpy": success.episode_success(one)[0],
+        "jax": success.episode_success(native.evaluate(world, cfg, g, starts).summary),
+    }
+    if mjx:
+        from quadstep.core import analysis
+
+        out["mjx"] = np.asarray(analysis.Analyser(world, cfg, n=k).evaluate(g, starts).success)
+    return out
+
+
+def run_figures(key: jax.Array, run_dir: Any, which: str = "heldout", replicates: int = 8,
+                eps: float = EPS, mjx: bool = False) -> dict[str, Any]:  # fmt: skip
+    """A run's champion (best.npz) from one of its start sets (``evolve.START_SETS``): the
+    successes in each code path and over the perturbed replicates, and the bar it is judged
+    by there (``success.rate`` for the held-out starts, ``ga.stop_rate`` for the others).
+    JSON-able."""
+    from quadstep.core import evolve
+    from quadstep.runs.run import load
+
+    run = load(run_dir)
+    g = run.best_genome
+    if g is None:
+        raise ValueError(f"{run_dir} holds no best genome (best.npz): train the run first")
+    starts = evolve.run_starts(run.world, run.cfg, run.seed, which)
+    by_path = paths(run.world, run.cfg, g, starts, mjx)
+    s = spread(key, run.world, run.cfg, g, starts, replicates, eps)
+    n = int(len(s.chaotic))
+    rate = run.cfg.success.rate if which == "heldout" else run.cfg.ga.stop_rate
+    return {
+        "run": str(run_dir),
+        "seed": run.seed,
+        "starts": which,
+        "n": n,
+        "paths": {name: int(ok.sum()) for name, ok in by_path.items()},
+        "paths_disagree": int((by_path["numpy"] != by_path["jax"]).sum()),
+        "replicates": [int(c) for c in s.counts],
+        "eps": eps,
+        "chaotic_starts": int(s.chaotic.sum()),
+        "bar": int(np.ceil(rate * n - 1e-9)),
+    }
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """A markdown table of ``run_figures`` rows."""
+    mjx = any("mjx" in r["paths"] for r in rows)
+    head = ["seed", "starts", "bar", "NumPy path", "JAX path", *(["MJX"] if mjx else []),
+            "paths disagree", "replicates: min / median / max (R)", "chaotic starts"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        c, p, n = np.array(r["replicates"]), r["paths"], r["n"]
+        cells = [str(r["seed"]), r["starts"], f"{r['bar']}/{n}", f"{p['numpy']}/{n}", f"{p['jax']}/{n}"]
+        cells += [f"{p.get('mjx', '-')}/{n}"] if mjx else []
+        cells += [str(r["paths_disagree"]), f"{c.min()} / {np.median(c):g} / {c.max()} ({len(c)})"]
+        cells.append(str(r["chaotic_starts"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

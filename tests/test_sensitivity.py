@@ -1,0 +1,67 @@
+"""The verdict's sensitivity: replicates of one genome with the last bits perturbed."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from quadstep.core import native_rollout, rollout
+from quadstep.runs.run import load
+from quadstep.studies import sensitivity
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def genome_and_starts(tiny_world, tiny_cfg):
+    g = np.asarray(jax.random.normal(jax.random.key(5), (tiny_cfg.ann.n_genes,)), np.float32) * 0.3
+    starts = jax.tree.map(np.asarray, rollout.sample_starts(tiny_world, tiny_cfg, jax.random.key(6), 3))
+    return g, starts
+
+
+def test_replicate_zero_is_the_genome_and_the_others_are_perturbed(tiny_world, tiny_cfg, genome_and_starts):
+    g, starts = genome_and_starts
+    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, eps=1e-3)
+    assert s.success.shape == s.fitness.shape == (3, 3) and s.counts.shape == (3,)
+    alone = native_rollout.NativeRollout(tiny_world, tiny_cfg, 1, 3).run(g[None], starts)
+    np.testing.assert_array_equal(s.fitness[0], alone.fitness[0])
+    assert (s.fitness[1:] != s.fitness[0]).any(axis=1).all()  # each replicate has its own noise
+
+
+def test_no_noise_gives_identical_replicates(tiny_world, tiny_cfg, genome_and_starts):
+    g, starts = genome_and_starts
+    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, eps=0.0)
+    np.testing.assert_array_equal(s.fitness, np.broadcast_to(s.fitness[0], s.fitness.shape))
+    assert not s.chaotic.any() and len(set(s.counts.tolist())) == 1
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [({"replicates": 0}, "replicates=0"), ({"eps": -1.0}, "eps=-1.0"), ({"eps": float("nan")}, "eps=nan")],
+)
+def test_bad_arguments_are_refused(tiny_world, tiny_cfg, genome_and_starts, kw, match):
+    g, starts = genome_and_starts
+    with pytest.raises(ValueError, match=match):
+        sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, **kw)
+    with pytest.raises(ValueError, match="one genome"):
+        sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g[:-1], starts)
+
+
+def test_the_cli_tabulates_a_run(tiny_run, tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import sensitivity as cli
+    finally:
+        sys.path.pop(0)
+    run_dir, _ = tiny_run
+    out = tmp_path / "rows.json"
+    assert cli.main([str(run_dir), "--replicates", "2", "--starts", "validation", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["starts"] == "validation" and len(row["replicates"]) == 2
+    assert set(row["paths"]) == {"numpy", "jax"} and row["n"] == load(run_dir).cfg.ga.champion_starts
+    assert "| seed | starts | bar |" in capsys.readouterr().out
+    assert cli.main([str(tmp_path / "nothing"), "--replicates", "2"]) == 2
+    assert "error:" in capsys.readouterr().err
