@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="RUN_DIR",
         default=None,
         help="continue the run in RUN_DIR from its newest checkpoint (its own config and seed); "
-        "with --generations N, extend it to N generations",
+        "with --generations N, extend it to N generations; with --no-until-success (or another "
+        "ga.stop_rate), continue a run that stopped at success",
     )
     p.add_argument(
         "--checkpoint-every",

@@ -1,7 +1,7 @@
 """The verdict's sensitivity: replicates of one genome with the last bits perturbed."""
 
+import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import jax
@@ -24,7 +24,7 @@ def genome_and_starts(tiny_world, tiny_cfg):
 
 def test_replicate_zero_is_the_genome_and_the_others_are_perturbed(tiny_world, tiny_cfg, genome_and_starts):
     g, starts = genome_and_starts
-    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, eps=1e-3)
+    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, ulps=100_000)
     assert s.success.shape == s.fitness.shape == (3, 3) and s.counts.shape == (3,)
     alone = native_rollout.NativeRollout(tiny_world, tiny_cfg, 1, 3).run(g[None], starts)
     np.testing.assert_array_equal(s.fitness[0], alone.fitness[0])
@@ -33,14 +33,14 @@ def test_replicate_zero_is_the_genome_and_the_others_are_perturbed(tiny_world, t
 
 def test_no_noise_gives_identical_replicates(tiny_world, tiny_cfg, genome_and_starts):
     g, starts = genome_and_starts
-    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, eps=0.0)
+    s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, ulps=0)
     np.testing.assert_array_equal(s.fitness, np.broadcast_to(s.fitness[0], s.fitness.shape))
     assert not s.chaotic.any() and len(set(s.counts.tolist())) == 1
 
 
 @pytest.mark.parametrize(
     ("kw", "match"),
-    [({"replicates": 0}, "replicates=0"), ({"eps": -1.0}, "eps=-1.0"), ({"eps": float("nan")}, "eps=nan")],
+    [({"replicates": 0}, "replicates=0"), ({"ulps": -1}, "ulps=-1"), ({"ulps": 0.5}, "ulps=0.5")],
 )
 def test_bad_arguments_are_refused(tiny_world, tiny_cfg, genome_and_starts, kw, match):
     g, starts = genome_and_starts
@@ -51,17 +51,18 @@ def test_bad_arguments_are_refused(tiny_world, tiny_cfg, genome_and_starts, kw, 
 
 
 def test_the_cli_tabulates_a_run(tiny_run, tmp_path, capsys):
-    sys.path.insert(0, str(ROOT / "experiments"))
-    try:
-        import sensitivity as cli
-    finally:
-        sys.path.pop(0)
+    spec = importlib.util.spec_from_file_location("sensitivity_cli", ROOT / "experiments" / "sensitivity.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
     run_dir, _ = tiny_run
     out = tmp_path / "rows.json"
     assert cli.main([str(run_dir), "--replicates", "2", "--starts", "validation", "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())
-    assert row["starts"] == "validation" and len(row["replicates"]) == 2
+    assert row["starts"] == "validation" and len(row["replicates"]) == 2 and row["ulps"] == 1
     assert set(row["paths"]) == {"numpy", "jax"} and row["n"] == load(run_dir).cfg.ga.champion_starts
     assert "| seed | starts | bar |" in capsys.readouterr().out
-    assert cli.main([str(tmp_path / "nothing"), "--replicates", "2"]) == 2
-    assert "error:" in capsys.readouterr().err
+    # a bad directory after a good one: an error line, and the good row is kept
+    assert cli.main([str(run_dir), str(tmp_path / "nothing"), "--replicates", "1", "--out", str(out)]) == 2
+    assert "error:" in capsys.readouterr().err and len(json.loads(out.read_text())) == 1
+    assert cli.main([str(run_dir), "--replicates", "0"]) == 2
+    assert "--replicates 0" in capsys.readouterr().err

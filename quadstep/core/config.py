@@ -256,7 +256,15 @@ def load_saved(path: str | Path) -> Config:
     """A run's config.json (``load``), a field it lacks from ``ADDED_LATER`` taking the value
     that run was made with, not today's default."""
     cfg = load(path)
-    d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+    return _made_with(cfg, json.loads(Path(path).read_text(encoding="utf-8-sig")))
+
+
+def from_saved_dict(d: dict[str, Any]) -> Config:
+    """``from_dict`` of a config a run saved (a checkpoint's), as ``load_saved`` reads one."""
+    return _made_with(from_dict(d), d)
+
+
+def _made_with(cfg: Config, d: dict[str, Any]) -> Config:
     missing = {k: v for k, v in ADDED_LATER.items() if k.split(".")[1] not in (d.get(k.split(".")[0]) or {})}
     return replace(cfg, missing) if missing else cfg
 
@@ -351,7 +359,7 @@ def validate(cfg: Config) -> None:
 # ----------------------------------------------------------------------------- identity
 
 EXTENSIBLE = ("ga.generations",)
-"""Config keys a resumed run may change: a run's first g generations do not depend on
+"""Config keys that extend a run when a resume changes them: a run's first g generations do not depend on
 how many follow (every generation's keys come from the seed and its index), so
 ``--resume RUN --generations N`` extends a run to N, bit for bit as if it had
 been started with N."""
@@ -361,7 +369,8 @@ STOP_FIELDS = ("ga.until_success", "ga.stop_rate", "ga.confirm_starts")
 a run ends and which candidate the end chooses, never what a generation does (the check
 only reads the state), so ``--resume RUN --no-until-success`` (or a higher
 ``ga.stop_rate``) continues a run that stopped, bit for bit as a run that had not stopped
-would have gone on."""
+would have gone on.  A stop is kept only if the checkpoint's rows reached both the old
+and the new bar; a stop turned on or made easier applies from the resumed generation on."""
 
 RESUMABLE = (*EXTENSIBLE, *STOP_FIELDS)
 """Every config key a resumed run may change (``EXTENSIBLE`` and ``STOP_FIELDS``)."""

@@ -60,8 +60,9 @@ def train(
       cfg: the config (``quadstep.default_config()``).  seed: every random draw of the run.
       out: the run directory (default ``runs/seed<SEED>-<date-time>``).
       overwrite: replace a run already in ``out``.  resume: continue the run in ``out``
-        (same cfg and seed; ``ga.generations`` may grow) from its newest good checkpoint,
-        bit for bit as if it had never stopped.
+        (same cfg and seed; ``ga.generations`` may grow and the stop at success's fields,
+        ``config.STOP_FIELDS``, change) from its newest good checkpoint, bit for bit as if
+        it had never stopped.
       checkpoint_every: generations between checkpoints (default: every block of
         ``ga.generations_per_call``); one is always written at the end and on SIGINT or
         SIGTERM, after which ``Interrupted`` is raised.
@@ -309,13 +310,18 @@ def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start
             f"resume={s.out}: the run is at generation {ck.generation}, past ga.generations={total}; "
             "a run can be extended, not shortened below what it has done"
         )
-    stopped = ck is not None and until_success.stopped(s.cfg, ck.metrics)
+    # a stop holds only if the rows' checks (made with the checkpoint's config) reached the new
+    # bar too: a lower ga.stop_rate must not turn a check whose later stages never ran into a stop
+    ck_cfg = (
+        config_mod.from_saved_dict(ck.meta["config"]) if ck is not None and "config" in ck.meta else saved.cfg
+    )
+    stopped = ck is not None and all(until_success.stopped(c, ck.metrics) for c in (s.cfg, ck_cfg))
     done = ck is not None and (ck.generation >= total or stopped)
     if meta.get("finished") and done and _summary_readable(s.out):
         how = ", stopped at success" if stopped else ""
         log(f"{s.out} holds a finished run (generation {ck.generation}{how}); nothing to resume")
         return _Start(meta, ck, resumed=True, finished=True, stopped=stopped)
-    if ck is not None and not stopped and until_success.stopped(saved.cfg, ck.metrics):
+    if ck is not None and not stopped and until_success.stopped(ck_cfg, ck.metrics):
         log(f"continuing {s.out} past its stop at success (generation {ck.generation})")
     was = rundir.saved_generations(s.out)
     if was != total and not stopped:

@@ -10,18 +10,19 @@ count from K starts has a spread that no choice of starts removes; a bar such as
 32 is only as sharp as that spread.
 
 ``spread`` measures it: R replicates of one genome, replicate 0 as it is and each other
-with independent noise of ``eps`` added to every weight (1e-7 by default: float32's
-rounding of a weight of order 1, half a million times below the GA's mutation step of
-0.05), every replicate from the same starts in the native training engine.  The starts
-on which the replicates disagree are the chaotic ones; the range of the success counts
-is the verdict's floor.  ``paths`` gives one genome's per-start success in each code
-path (and MJX's float32 physics, if asked).
+with every weight moved by ``ulps`` units in the last place of its float32 value (one by
+default: the smallest change there is, far below anything the GA selects on: its
+mutation step is 0.05), in a random direction, every replicate from the same starts in
+the native training engine.  The starts on which the replicates disagree are the
+chaotic ones; the range of the success counts is the verdict's floor.  ``paths`` gives
+one genome's per-start success in each code path (and MJX's float32 physics, if asked).
 
     python experiments/sensitivity.py runs/strategies_875/default/seed*   # (see --help)
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -32,9 +33,6 @@ if TYPE_CHECKING:
     from quadstep.core.config import Config
     from quadstep.core.rollout import Start
     from quadstep.core.world import World
-
-EPS = 1e-7
-"""Default noise (absolute, per weight) of the perturbed replicates."""
 
 
 class Spread(NamedTuple):
@@ -58,29 +56,36 @@ def spread(
     genome: np.ndarray,
     starts: Start,
     replicates: int = 8,
-    eps: float = EPS,
+    ulps: int = 1,
 ) -> Spread:
     """Per-start success of ``replicates`` copies of ``genome`` (n_genes,), all but the
-    first with N(0, eps^2) noise on every weight (drawn from ``key``), from ``starts``
-    (K starts) in the native engine (``native_rollout.NativeRollout``: one batch of R x K
-    episodes, each as it would run alone)."""
+    first with every weight moved by ``ulps`` float32 units in the last place, up or down
+    at random (from ``key``), from ``starts`` (K starts) in the native engine
+    (``native_rollout.NativeRollout``: one batch of R x K episodes, each as it would run
+    alone)."""
     import jax
 
     from quadstep.core import native_rollout, success
 
-    if replicates < 1:
-        raise ValueError(f"replicates={replicates}: need at least 1 (the genome itself)")
-    if not eps >= 0:
-        raise ValueError(f"eps={eps}: the perturbation's size must be >= 0")
+    check(replicates, ulps)
     g = np.asarray(genome, np.float32)
     if g.shape != (cfg.ann.n_genes,):
         raise ValueError(f"genome of shape {g.shape}: pass one genome ({cfg.ann.n_genes},)")
-    noise = np.asarray(jax.random.normal(key, (replicates - 1, g.size)), np.float32) * np.float32(eps)
-    genomes = np.concatenate([g[None], g[None] + noise])
+    sign = np.where(np.asarray(jax.random.bernoulli(key, 0.5, (replicates - 1, g.size))), 1, -1)
+    # np.spacing: the float32 gap from each weight to the next one away from zero
+    genomes = np.concatenate([g[None], g[None] + (sign * ulps * np.spacing(g)).astype(np.float32)])
     k = int(np.shape(starts.qpos)[0])
     summary = native_rollout.NativeRollout(world, cfg, replicates, k).run(genomes, starts)
     ok = success.episode_success(summary)
     return Spread(ok, ok.sum(axis=1), (ok != ok[:1]).any(axis=0), np.asarray(summary.fitness))
+
+
+def check(replicates: int, ulps: int) -> None:
+    """ValueError unless replicates >= 1 and ulps >= 0 (integers)."""
+    if not (isinstance(replicates, int) and replicates >= 1):
+        raise ValueError(f"replicates={replicates!r}: need an integer >= 1 (the genome itself)")
+    if not (isinstance(ulps, int) and ulps >= 0):
+        raise ValueError(f"ulps={ulps!r}: the perturbation is a whole number of float32 ulps >= 0")
 
 
 def paths(
@@ -105,22 +110,30 @@ def paths(
     return out
 
 
-def run_figures(key: jax.Array, run_dir: Any, which: str = "heldout", replicates: int = 8,
-                eps: float = EPS, mjx: bool = False) -> dict[str, Any]:  # fmt: skip
+def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", replicates: int = 8,
+                ulps: int = 1, mjx: bool = False) -> dict[str, Any]:  # fmt: skip
     """A run's champion (best.npz) from one of its start sets (``evolve.START_SETS``): the
     successes in each code path and over the perturbed replicates, and the bar it is judged
     by there (``success.rate`` for the held-out starts, ``ga.stop_rate`` for the others).
-    JSON-able."""
+    JSON-able.  ValueError (before anything runs) for a run without a champion or without
+    that start set, or bad replicates / ulps."""
     from quadstep.core import evolve
     from quadstep.runs.run import load
 
+    check(replicates, ulps)
     run = load(run_dir)
     g = run.best_genome
     if g is None:
         raise ValueError(f"{run_dir} holds no best genome (best.npz): train the run first")
+    sizes = {"heldout": run.cfg.success.heldout_starts, "validation": run.cfg.ga.champion_starts,
+             "confirmation": run.cfg.ga.confirm_starts}  # fmt: skip
+    if which not in sizes:
+        raise ValueError(f"start set {which!r}: choose one of {', '.join(sizes)}")
+    if sizes[which] < 1:
+        raise ValueError(f"{run_dir} has no {which} starts (its config sets 0 of them): choose heldout")
     starts = evolve.run_starts(run.world, run.cfg, run.seed, which)
     by_path = paths(run.world, run.cfg, g, starts, mjx)
-    s = spread(key, run.world, run.cfg, g, starts, replicates, eps)
+    s = spread(key, run.world, run.cfg, g, starts, replicates, ulps)
     n = int(len(s.chaotic))
     rate = run.cfg.success.rate if which == "heldout" else run.cfg.ga.stop_rate
     return {
@@ -131,7 +144,7 @@ def run_figures(key: jax.Array, run_dir: Any, which: str = "heldout", replicates
         "paths": {name: int(ok.sum()) for name, ok in by_path.items()},
         "paths_disagree": int((by_path["numpy"] != by_path["jax"]).sum()),
         "replicates": [int(c) for c in s.counts],
-        "eps": eps,
+        "ulps": ulps,
         "chaotic_starts": int(s.chaotic.sum()),
         "bar": int(np.ceil(rate * n - 1e-9)),
     }
