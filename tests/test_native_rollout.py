@@ -105,3 +105,21 @@ def test_an_unknown_engine_is_refused():
     with pytest.raises(ValueError, match="rollout.engine='warp'"):
         rollout.RolloutConfig(engine="warp").check()
     assert rollout.resolve_engine("auto") == "native"  # these tests run on a CPU
+
+
+def test_stepping_only_running_episodes_changes_no_summary(tiny_world, tiny_cfg):
+    """freeze=True (the default) skips the physics of fallen or arrived episodes: the same
+    summary, bit for bit, as stepping every episode to the end, for fewer episode-steps.
+    (A low tilt limit makes most of these random genomes fall early.)"""
+    from quadstep.core import config
+
+    cfg = config.replace(tiny_cfg, {"fitness.tilt_limit_deg": 10.0, "rollout.episode_seconds": 2.0})
+    p, k = 4, 2
+    genomes, starts = _batch(tiny_world, cfg, p, k, seed=4)
+    every = native_rollout.NativeRollout(tiny_world, cfg, p, k, freeze=False)
+    running = native_rollout.NativeRollout(tiny_world, cfg, p, k)
+    a, b = every.run(genomes, starts), running.run(genomes, starts)
+    assert a.fallen.any()
+    for f in rollout.Summary._fields:
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert every.stepped == p * k * rollout.n_steps(cfg) > running.stepped

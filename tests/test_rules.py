@@ -303,6 +303,20 @@ def test_a_blow_up_before_the_goal_scores_zero(play, tiny_world, tiny_cfg, order
     assert active[:t_goal].all() and not active[t_goal:].any()
 
 
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("after", [5, 0], ids=["5-steps-after", "the-falling-step"])
+def test_a_blow_up_after_a_fall_keeps_the_fall(play, tiny_world, tiny_cfg, order, after):
+    """A fall ends the episode: what its physics does next (here: blows up) is not recorded,
+    so the native engine may stop stepping it (``EpisodeRules.running``)."""
+    seq = walk(tiny_world)
+    ref_r, _, t_goal = reference(tiny_world, tiny_cfg.fitness, seq)
+    t_fall = t_goal - 20
+    s, r, active = play(blow_up(tip(seq, t_fall, 0.2), t_fall + after), order=order)
+    assert s.fallen and not s.unstable and not s.reached
+    assert active[:t_fall].all() and not active[t_fall:].any()
+    np.testing.assert_allclose(s.fitness, ref_r[:t_fall].sum(), rtol=1e-5)
+
+
 # --- at_goal="continue": eq (9) runs on after the goal, and so do falls and blow-ups ---
 
 

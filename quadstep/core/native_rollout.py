@@ -13,7 +13,11 @@ through one ``jax.pure_callback`` per generation (``make_evaluate``).
 One control step, in the order of the MJX scan body (``rollout.make_rollout``):
 
     read sensordata, foot sites -> rules.update -> controller.step
-    -> write ctrl -> Batch.step -> discard unstable steps (rollout.sane)
+    -> write ctrl -> Batch.step (the running episodes) -> discard unstable steps (rollout.sane)
+
+Only the episodes still running are stepped: the rules no longer read the physics of one
+that fell or arrived (``EpisodeRules.running``), so the summary is that of stepping all
+of them to the end, for a fraction of the physics.
 
 Contacts are not read: a generation's figures (fitness, distances, reached,
 fallen, unstable) do not depend on them; ``foot_on_step`` and ``steps_to_cross``
@@ -53,9 +57,21 @@ class NativeRollout:
       world, cfg: the world and config (cfg.rollout.episode_seconds sets the steps).
       population, starts: P genomes, each from K starts, per run.
       nthread: batch threads (0: every CPU).
+      freeze: step only the episodes still ``running`` (``rollout.EpisodeRules``: the
+        rules no longer read a fallen or arrived episode's physics, so the summary is the
+        same, bit for bit, as with freeze=False, which steps every episode to the end).
     """
 
-    def __init__(self, world: World, cfg: Config, population: int, starts: int, *, nthread: int = 0):
+    def __init__(
+        self,
+        world: World,
+        cfg: Config,
+        population: int,
+        starts: int,
+        *,
+        nthread: int = 0,
+        freeze: bool = True,
+    ):
         if population < 1 or starts < 1:
             raise ValueError(
                 f"population={population}, starts={starts}: a native batch needs at least one of each"
@@ -71,7 +87,9 @@ class NativeRollout:
         self._sensordata = b.bind("sensordata")
         self._site_xpos = b.bind("site_xpos")
         self._dt = float(world.model.opt.timestep)
+        self.freeze = freeze
         self.timing: dict[str, float] = {}
+        self.stepped = 0  # episode-steps the last run simulated (P x K x steps without freeze)
 
     def run(self, genomes: np.ndarray, starts: rollout.Start) -> rollout.Summary:
         """Every genome from every start.
@@ -103,6 +121,7 @@ class NativeRollout:
         no_top = np.zeros((p, k, 4), bool)
         feet = rules.foot_sites
         t_ctrl = t_phys = 0.0
+        self.stepped = 0
         t_run = time.perf_counter()
         with np.errstate(over="ignore", invalid="ignore"):  # a blown-up state is caught below
             for i in range(self.steps):
@@ -111,10 +130,12 @@ class NativeRollout:
                 foot_xyz = self._site_xpos[:, feet].astype(np.float32).reshape(p, k, 4, 3)
                 ep, _, _ = rules.update(ep, obs, foot_xyz, no_top, i)
                 cpg_state, ctrl, _ = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs, np)
+                ids = rules.running(ep).reshape(self.n) if self.freeze else None
                 prev = {f: a.copy() for f, a in state.items()}
                 self._ctrl[:] = ctrl.reshape(self.n, -1)
                 t1 = time.perf_counter()
-                blew_up = physics_step(self.batch, state, prev, self._dt)
+                blew_up = physics_step(self.batch, state, prev, self._dt, ids)
+                self.stepped += self.n if ids is None else int(ids.sum())
                 t2 = time.perf_counter()
                 ep = rules.mark_unstable(ep, blew_up.reshape(p, k))
                 t_ctrl += t1 - t0
@@ -125,16 +146,24 @@ class NativeRollout:
 
 
 def physics_step(
-    batch: mujoco.batch.Batch, state: dict[str, np.ndarray], prev: dict[str, np.ndarray], dt: float
+    batch: mujoco.batch.Batch,
+    state: dict[str, np.ndarray],
+    prev: dict[str, np.ndarray],
+    dt: float,
+    ids: np.ndarray | None = None,
 ) -> np.ndarray:
-    """One mj_step of every simulation of ``batch``; the unstable ones (returned, (nsim,)
-    bool) are put back to ``prev`` (copies of the bound ``state`` fields ``STATE_FIELDS``)."""
+    """One mj_step of the simulations ``ids`` ((nsim,) bool; None: all) of ``batch``; the
+    unstable ones (returned, (nsim,) bool, False for those not stepped) are put back to
+    ``prev`` (copies of the bound ``state`` fields ``STATE_FIELDS``)."""
     failed = np.zeros(batch.nsim, bool)
+    if ids is not None and not ids.any():
+        return failed
     try:
-        batch.step()
+        batch.step(ids=ids)
     except mujoco.batch.SimulationError as e:  # those kept their state; treat as unstable
         failed[np.asarray(e.ids)] = True
-    # native MuJoCo resets a simulation whose state diverges (time goes back to ~0)
+    # native MuJoCo resets a simulation whose state diverges (time goes back to ~0);
+    # one not stepped keeps its time (masked below)
     reset = state["time"] < prev["time"] + 0.5 * dt
     qpos, qvel = state["qpos"], state["qvel"]
     # the whole batch at once first (a NaN fails it too): per-row checks cost more than the rest
@@ -144,6 +173,8 @@ def physics_step(
         and np.isfinite(qpos).all()
     )
     blew_up = failed | reset if all_sane else failed | reset | ~rollout.sane(qpos, qvel, xp=np)
+    if ids is not None:
+        blew_up &= ids
     if blew_up.any():
         for f, a in state.items():
             a[blew_up] = prev[f][blew_up]

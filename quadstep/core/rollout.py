@@ -297,8 +297,10 @@ class EpisodeRules:
     the physics blows up (unstable) or the time is up; with ``fitness.at_goal="end"``
     also until the torso is within the goal radius.  From that arrival on the
     outcome is frozen: every remaining step earns the cap, and a later fall or
-    blow-up is not recorded (the physics may go on being stepped, the rules no
-    longer look at it).  With "continue", eq (9) and the fall and blow-up rules
+    blow-up is not recorded.  A fall is final too: a blow-up after it is not
+    recorded, the episode keeps the fitness it had when it fell.  So once an
+    episode is not ``running`` the rules no longer look at its physics (MJX steps
+    it on; the native engine stops stepping it).  With "continue", eq (9) and the fall and blow-up rules
     run to the end of the episode, the goal's arrival only noted (``reached``).
     """
 
@@ -414,14 +416,21 @@ class EpisodeRules:
         """The episode has ended at the goal (at_goal="end"), bool ()."""
         return ep.reached & self.end_at_goal
 
+    def running(self, ep: Episode) -> jax.Array:
+        """bool (): the episode's physics still matters: it has not fallen, blown up or
+        (at_goal="end") arrived.  Read after ``update``: the physics step that follows
+        counts only for running episodes."""
+        return ep.alive & ~self._ended(ep)
+
     def mark_unstable(self, ep: Episode, blew_up: jax.Array) -> Episode:
         """The physics step just taken was discarded as unstable (``sane``).
 
-        With at_goal="end" a blow-up after the goal was reached (including the step
-        taken from the arrival's state) is not recorded: the episode had ended, its
-        fitness and success are those of the arrival.
+        Recorded only for a ``running`` episode: a blow-up after a fall, or (at_goal="end")
+        after the goal was reached (including the step taken from the arrival's state),
+        is not: the episode had ended, its fitness and success are those of the fall or
+        the arrival.
         """
-        return ep._replace(unstable=ep.unstable | (blew_up & ~self._ended(ep)))
+        return ep._replace(unstable=ep.unstable | (blew_up & self.running(ep)))
 
     def summary(self, ep: Episode) -> Summary:
         """The episode's (or a batch's) outcome from its final bookkeeping."""
