@@ -41,7 +41,7 @@ def populations(run_dir: Path):
     from quadstep.runs.run import load
 
     run = load(run_dir)
-    gen, path = checkpoint.listing(run_dir)[-1]
+    gen, path = max(checkpoint.listing(run_dir))  # the newest
     arrays, _ = checkpoint.read(path)
     (key,) = [k for k in arrays if k.endswith("population") and arrays[k].ndim == 2]
     late = np.asarray(arrays[key], np.float32)
