@@ -83,6 +83,11 @@ ARMS = (
         {"rollout.n_starts": 1},
     ),
     Arm(
+        "worst_of_8",
+        "the default scored from the worst of 8 starts, 64 genomes (the same episodes a generation)",
+        {"rollout.n_starts": 8, "ga.population": 64},
+    ),
+    Arm(
         "cma_es",
         "CMA-ES (evosax), worst of 4 starts",
         {"ga.strategy": "cma_es"},
