@@ -79,6 +79,23 @@ def test_the_report_tabulates_and_plots_what_ran(tmp_path):
     assert json.loads((tmp_path / "strategies.json").read_text())["default"]["successes"] == 2
 
 
+def test_the_report_shows_the_search_and_its_choice(tmp_path):
+    rows = [
+        {"setting": {"ga.mutation_std": 0.03}, "successes": 0, "seeds": 2, "median_s": float("inf"),
+         "median_best_fitness": 410.2},
+        {"setting": {"ga.mutation_std": 0.1}, "successes": 1, "seeds": 2, "median_s": 140.0,
+         "median_best_fitness": 980.0},
+    ]  # fmt: skip
+    (tmp_path / st.SEARCH).mkdir()
+    found = {"cma_es": {"seeds": [1000, 1001], "budget": 23_040_000, "settings": rows, "chosen": 1}}
+    (tmp_path / st.SEARCH / "search.json").write_text(json.dumps(found))
+    st.report(tmp_path, st.ARMS)
+    text = (tmp_path / "strategies.md").read_text()
+    assert "| cma_es | ga.mutation_std=0.03 | 1000,1001 | 23.0 M | 0/2 | never | 410 |  |" in text
+    assert "| cma_es | ga.mutation_std=0.1 | 1000,1001 | 23.0 M | 1/2 | 140 | 980 | yes |" in text
+    assert st.chosen_setting(tmp_path, st.arm("cma_es")) == {"ga.mutation_std": 0.1}
+
+
 def test_an_arm_without_its_search_is_refused(tmp_path):
     with pytest.raises(RunError, match="--search first"):
         st.chosen_setting(tmp_path, st.arm("cma_es"))

@@ -335,6 +335,29 @@ def table(out: Path, arms: Sequence[Arm]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def search_table(out: Path) -> str:
+    """The parameter search's table (markdown; "" before any search): per arm and setting,
+    its seeds' successes, median time to success and median best fitness, the chosen one
+    marked."""
+    path = Path(out) / SEARCH / "search.json"
+    if not path.is_file():
+        return ""
+    lines = [
+        "| arm | setting | seeds | budget (env-steps) | successes | time to success, median (s) | "
+        "best fitness (median) | chosen |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, found in json.loads(path.read_text()).items():
+        for i, row in enumerate(found["settings"]):
+            shown = ", ".join(f"{k}={v}" for k, v in row["setting"].items())
+            lines.append(
+                f"| {name} | {shown} | {','.join(map(str, found['seeds']))} | {found['budget'] / 1e6:.1f} M | "
+                f"{row['successes']}/{row['seeds']} | {_s(row['median_s'])} | {row['median_best_fitness']:.0f} | "
+                f"{'yes' if i == found['chosen'] else ''} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
     """Fraction of seeds with a successful gait against wall time, one curve per arm."""
     import matplotlib
@@ -364,10 +387,12 @@ def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
 
 
 def report(out: Path, arms: Sequence[Arm]) -> str:
-    """Write out/strategies.md (the table) and out/strategies.png (the plot); the table."""
+    """Write out/strategies.md (the table, and the search's) and out/strategies.png (the plot);
+    the study's table."""
     out = Path(out)
     text = table(out, arms)
-    (out / "strategies.md").write_text(text)
+    found = search_table(out)
+    (out / "strategies.md").write_text(text + (f"\nThe parameter search:\n\n{found}" if found else ""))
     plot(out, arms, out / "strategies.png")
     summary = {a.name: summarise(outcomes(out, a)) for a in arms if outcomes(out, a)}
     (out / "strategies.json").write_text(json.dumps(summary, indent=2) + "\n")
