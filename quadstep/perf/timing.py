@@ -189,6 +189,8 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
 
     gen = Generation(world, cfg, n_devices, engine)
     native = gen.evolver.native
+    if native:  # every episode to its end, as MJX steps them: env-steps/s counts simulated steps
+        native.freeze = False
 
     def call():
         gen()
