@@ -380,7 +380,8 @@ def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
     ax.set_xlabel("wall time from the command's start (s, 2 CPU cores)")
     ax.set_ylabel("fraction of seeds with a successful gait")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    if ax.get_legend_handles_labels()[0]:  # no curve before any arm has finished a run
+        ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
