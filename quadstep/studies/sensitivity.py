@@ -125,13 +125,9 @@ def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", rep
     g = run.best_genome
     if g is None:
         raise ValueError(f"{run_dir} holds no best genome (best.npz): train the run first")
-    sizes = {"heldout": run.cfg.success.heldout_starts, "validation": run.cfg.ga.champion_starts,
-             "confirmation": run.cfg.ga.confirm_starts}  # fmt: skip
-    if which not in sizes:
-        raise ValueError(f"start set {which!r}: choose one of {', '.join(sizes)}")
-    if sizes[which] < 1:
+    starts = evolve.run_starts(run.world, run.cfg, run.seed, which)  # names the sets if unknown
+    if int(np.shape(starts.qpos)[0]) < 1:
         raise ValueError(f"{run_dir} has no {which} starts (its config sets 0 of them): choose heldout")
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, which)
     by_path = paths(run.world, run.cfg, g, starts, mjx)
     s = spread(key, run.world, run.cfg, g, starts, replicates, ulps)
     n = int(len(s.chaotic))
