@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nthread", type=int, default=0, help="native threads (0: one per core)")
     p.add_argument("--no-native", action="store_true", help="skip the native MuJoCo peer")
     p.add_argument("--no-profile", action="store_true", help="skip the physics-only profile rows")
+    p.add_argument(
+        "--terrain", action="store_true", help="also time a terrain drawn per episode beside the fixed step"
+    )
     # not _cli.add_cache_option: here the default is a fresh cache, so that 'cold' is cold
     p.add_argument(
         "--cache-dir",
@@ -148,6 +151,7 @@ def bench_settings(args: argparse.Namespace) -> BenchSettings:
         nthread=args.nthread,
         native=not args.no_native,
         profile=not args.no_profile,
+        terrain=args.terrain,
         cache_dir=args.cache_dir,
     )
 

@@ -124,10 +124,9 @@ CASES = [
     (["--config", "{files}/unknown_key.json"], ["unknown config key 'ga.popsize'", "Valid keys:"]),
     (["--config", "{files}/bad.json"], ["bad.json is not valid JSON"]),
     (["--config", "{files}/missing.json"], ["missing.json does not exist"]),
-    # a step height <= 0, or one the legs cannot meet
+    # a step height <= 0 (one the legs cannot reach is built, with a warning: test_terrain)
     (["--set", "world.step_height_ratio=0"], ["world.step_height_ratio=0.0 must be > 0"]),
     (["--set", "world.step_height_ratio=-0.2"], ["world.step_height_ratio=-0.2 must be > 0"]),
-    (["--set", "world.step_height_ratio=1.5"], ["world.step_height_ratio=1.5", "cannot reach its top"]),
     # an MJCF that is missing or does not parse: MuJoCo's message, with file and line
     (["--set", "world.mjcf={files}/missing.xml"], ["missing.xml does not exist"]),
     (["--set", "world.mjcf={files}/unclosed.xml"], ["unclosed.xml does not parse", "Line number=3"]),

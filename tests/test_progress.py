@@ -137,7 +137,7 @@ def test_config_text_marks_what_differs_from_the_defaults():
 def test_train_prints_the_config_first_and_the_files_last(tiny_run):
     out, p = tiny_run
     lines = p.stdout.splitlines()
-    assert lines[0].startswith("config (") and any("*population=8" in line for line in lines[:12])
+    assert lines[0].startswith("config (") and any("*population=8" in line for line in lines[:16])
     assert f"python -m quadstep.evaluate {out}" in lines[-1]
     listing = "\n".join(lines[-16:])
     for f in ("best.mp4", "best.npz", "metrics.csv", "summary.json", "fitness_spread.png"):

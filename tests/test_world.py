@@ -118,7 +118,6 @@ def test_standing_still_is_stable_in_native_mujoco(w):
     [
         ({"step_height_ratio": 0.0}, "step_height_ratio"),
         ({"step_height_ratio": -0.25}, "step_height_ratio"),
-        ({"step_height_ratio": 1.5}, "cannot reach"),
         ({"goal_x": 0.5}, "beyond the step"),
         ({"mjcf": "/nonexistent/scene.xml"}, "does not exist"),
     ],

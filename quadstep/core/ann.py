@@ -26,7 +26,13 @@ import jax
 import jax.numpy as jnp
 
 N_IN = 7
+"""The paper's inputs: goal distance, goal angle, step distance, the four joint-1 angles."""
 N_OUT = 16
+
+OPTIONAL_INPUTS = {"pitch": 1, "contacts": 4, "ground_ahead": 1}
+"""Inputs ``ann.inputs`` may add after the paper's seven (name: how many), in this order
+(``quadstep.core.controller.sense``): the torso's pitch, each foot touching the ground,
+and the height of the ground ahead."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,10 @@ class ANNConfig:
         (the prototype's finding) instead of one that must first discover rhythm.
       angle_scale_deg: goal angle that reads +-1 at the input (deg).
       step_scale: step distance that reads +-1 at the input (m).
+      inputs: optional inputs after the paper's seven, comma-separated names of
+        ``OPTIONAL_INPUTS`` ("" for the paper's network; e.g. "pitch,ground_ahead").
+      pitch_scale_deg: torso pitch that reads +-1 (deg).
+      ahead: how far ahead of the torso, along its heading, "ground_ahead" looks (m).
     """
 
     hidden: int = 16
@@ -52,10 +62,24 @@ class ANNConfig:
     prior_b: float = 4.5
     angle_scale_deg: float = 90.0
     step_scale: float = 0.5
+    inputs: str = ""
+    pitch_scale_deg: float = 30.0
+    ahead: float = 0.3
+
+    @property
+    def extra_inputs(self) -> tuple[str, ...]:
+        """The optional inputs, in ``OPTIONAL_INPUTS``'s order."""
+        names = {n.strip() for n in self.inputs.split(",") if n.strip()}
+        return tuple(n for n in OPTIONAL_INPUTS if n in names)
+
+    @property
+    def n_in(self) -> int:
+        """Inputs: the paper's seven and the optional ones."""
+        return N_IN + sum(OPTIONAL_INPUTS[n] for n in self.extra_inputs)
 
     @property
     def n_genes(self) -> int:
-        return N_IN * self.hidden + self.hidden + self.hidden * N_OUT + N_OUT
+        return self.n_in * self.hidden + self.hidden + self.hidden * N_OUT + N_OUT
 
     def check(self) -> None:
         """Raise ValueError for a network or prior that cannot be built."""
@@ -70,11 +94,22 @@ class ANNConfig:
             raise ValueError(f"ann.temperature={self.temperature} must be > 0")
         if self.init_std < 0:
             raise ValueError(f"ann.init_std={self.init_std} must be >= 0")
+        unknown = [
+            n.strip() for n in self.inputs.split(",") if n.strip() and n.strip() not in OPTIONAL_INPUTS
+        ]
+        if unknown:
+            raise ValueError(
+                f"ann.inputs={self.inputs!r}: unknown input {unknown[0]!r}; choose from "
+                f"{', '.join(OPTIONAL_INPUTS)} (comma-separated), or '' for the paper's seven"
+            )
+        for name in ("pitch_scale_deg", "ahead"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"ann.{name}={getattr(self, name)} must be a number > 0")
         _prior_outputs(self)
 
 
 class ANNParams(NamedTuple):
-    """Weights: w1 (7, H), b1 (H,), w2 (H, 16), b2 (16,)."""
+    """Weights: w1 (I, H), b1 (H,), w2 (H, 16), b2 (16,); I = ``ANNConfig.n_in`` (7: the paper's)."""
 
     w1: jax.Array
     b1: jax.Array
@@ -84,19 +119,19 @@ class ANNParams(NamedTuple):
 
 def unflatten(cfg: ANNConfig, genome: jax.Array) -> ANNParams:
     """Split a genome (n_genes,) into the layer weights."""
-    h = cfg.hidden
+    h, n_in = cfg.hidden, cfg.n_in
     if genome.shape[-1] != cfg.n_genes:
         raise ValueError(
-            f"genome has {genome.shape[-1]} genes but a 7-{h}-16 network needs "
-            f"{cfg.n_genes}; was it saved with another ann.hidden?"
+            f"genome has {genome.shape[-1]} genes but a {n_in}-{h}-16 network needs "
+            f"{cfg.n_genes}; was it saved with another ann.hidden or ann.inputs?"
         )
-    sizes = (N_IN * h, h, h * N_OUT, N_OUT)
+    sizes = (n_in * h, h, h * N_OUT, N_OUT)
     offsets = [0]
     for s in sizes:
         offsets.append(offsets[-1] + s)
     w1, b1, w2, b2 = (genome[..., a:b] for a, b in zip(offsets[:-1], offsets[1:], strict=False))
     return ANNParams(
-        w1.reshape(genome.shape[:-1] + (N_IN, h)),
+        w1.reshape(genome.shape[:-1] + (n_in, h)),
         b1,
         w2.reshape(genome.shape[:-1] + (h, N_OUT)),
         b2,
@@ -117,17 +152,17 @@ def sigmoid(cfg: ANNConfig, s: Any, xp: Any = jnp) -> Any:
 
 
 def forward(cfg: ANNConfig, params: ANNParams, inputs: Any, xp: Any = jnp) -> Any:
-    """Outputs O (..., 16) in (0, 1) from the scaled inputs (..., 7).
+    """Outputs O (..., 16) in (0, 1) from the scaled inputs (..., I).
 
     One network: params as ``unflatten`` gives them.  A batch (the native engine):
-    inputs (P, K, 7) of P networks with w1 (P, 7, H), b1 (P, 1, H), w2 (P, H, 16),
+    inputs (P, K, I) of P networks with w1 (P, I, H), b1 (P, 1, H), w2 (P, H, 16),
     b2 (P, 1, 16), each network run on its K inputs (``batched``)."""
     hidden = sigmoid(cfg, inputs @ params.w1 + params.b1, xp)
     return sigmoid(cfg, hidden @ params.w2 + params.b2, xp)
 
 
 def batched(cfg: ANNConfig, genomes: Any) -> ANNParams:
-    """P networks (P, n_genes) laid out for ``forward`` on (P, K, 7) inputs."""
+    """P networks (P, n_genes) laid out for ``forward`` on (P, K, I) inputs."""
     p = unflatten(cfg, genomes)
     return p._replace(b1=p.b1[:, None, :], b2=p.b2[:, None, :])
 
@@ -164,7 +199,7 @@ def prior_mean(cfg: ANNConfig) -> jax.Array:
     # zero hidden->output weights that does not reach the outputs.
     b2 = jnp.tile(jnp.array([_logit(cfg, o_feed), _logit(cfg, o_b)]), N_OUT // 2)
     h = cfg.hidden
-    return flatten(ANNParams(jnp.zeros((N_IN, h)), jnp.zeros(h), jnp.zeros((h, N_OUT)), b2))
+    return flatten(ANNParams(jnp.zeros((cfg.n_in, h)), jnp.zeros(h), jnp.zeros((h, N_OUT)), b2))
 
 
 def sample(cfg: ANNConfig, key: jax.Array, n: int) -> jax.Array:

@@ -289,6 +289,26 @@ def check_values(cfg: Config) -> None:
             check_value(f"{sec.name}.{f.name}", getattr(section, f.name))
 
 
+def _check_drawn_terrain(cfg: Config) -> None:
+    """With ``rollout.random_terrain``, every terrain the ranges can draw must make a world."""
+    from quadstep.core import world as world_mod
+
+    r = cfg.rollout
+    if not r.random_terrain:
+        return
+    r.check()  # the ranges themselves first
+    for ratio in (r.height_min, r.height_max):
+        for x in (cfg.world.step_x - r.step_x_noise, cfg.world.step_x + r.step_x_noise):
+            try:
+                world_mod.check(dataclasses.replace(cfg.world, step_height_ratio=ratio, step_x=x))
+            except ValueError as e:
+                raise ConfigError(
+                    f"rollout.random_terrain draws a terrain (height ratio {ratio:g}, face at x = {x:g} m) "
+                    f"that makes no world: {e} Narrow rollout.height_min/height_max or "
+                    "rollout.step_x_noise, or move world.step_x / world.goal_x."
+                ) from None
+
+
 def validate(cfg: Config) -> None:
     """Raise ConfigError for any value that cannot make a run."""
     from quadstep.core import world as world_mod
@@ -297,6 +317,7 @@ def validate(cfg: Config) -> None:
     check_values(cfg)
     try:
         world_mod.check(cfg.world)
+        _check_drawn_terrain(cfg)
         cfg.cpg.check(b_min=1.0)
         cfg.fitness.check()
         cfg.rollout.check()

@@ -11,6 +11,10 @@ T = 0.2 sigmoid responds to small weights (scales in ``ann.ANNConfig``):
                       (step_scale 0.5 m, about a body length: the input moves
                       most while the legs are at the step)
     3-6 joint-1 angle of FL, FR, HL, HR / its range limit (50 deg)
+
+and, after them, the optional inputs ``ann.inputs`` names (``sense``), what a real robot
+could measure: the torso's pitch, a contact switch per foot, and the height of the ground
+ahead (a rangefinder's), each from the state and the episode's terrain.
 """
 
 from __future__ import annotations
@@ -22,8 +26,12 @@ import jax
 import jax.numpy as jnp
 
 from quadstep import constants as C
-from quadstep.core import ann, cpg
+from quadstep.core import ann, cpg, terrain
 from quadstep.core.world import World
+
+CONTACT_MARGIN = 0.005
+"""A foot "touches" (the "contacts" input) within this of the ground below it, beyond its
+radius (m): the travel of a contact switch."""
 
 
 class Observation(NamedTuple):
@@ -69,6 +77,46 @@ def ann_inputs(world: World, cfg: ann.ANNConfig, obs: Observation, xp: Any = jnp
     return xp.concatenate([xp.stack(scalars, axis=-1), j1], axis=-1)
 
 
+def sense(
+    world: World,
+    cfg: ann.ANNConfig,
+    obs: Observation,
+    foot_xyz: Any,
+    drawn: terrain.TerrainParams | None = None,
+    xp: Any = jnp,
+) -> Any:
+    """The optional inputs ``cfg.inputs`` names, (..., n_in - 7), or None for none.
+
+    Args:
+      obs: the sensors.  foot_xyz (..., 4, 3): the foot sites (m).
+      drawn: the episode's terrain (params (...,)), None for the world's.
+
+    "pitch": the torso's x axis' z / sin(pitch_scale_deg), clipped to [-1, 1] (nose up > 0).
+    "contacts" (4): 1 where a foot is within its radius + ``CONTACT_MARGIN`` of the ground
+    below it, else 0.  "ground_ahead": the ground's height ``cfg.ahead`` m ahead of the
+    torso (along its heading) less the height below it, over leg B, clipped to [-1, 1].
+    """
+    names = cfg.extra_inputs
+    if not names:
+        return None
+    parts = []
+    if "pitch" in names:
+        parts.append(xp.clip(obs.heading[..., 2:3] / math.sin(math.radians(cfg.pitch_scale_deg)), -1.0, 1.0))
+    if "contacts" in names:
+        ground = terrain.ground_height(world, drawn, foot_xyz[..., 0], foot_xyz[..., 1], xp)
+        foot_r = float(world.model.geom_size[world.foot_geoms[0], 0])
+        parts.append((foot_xyz[..., 2] - ground < foot_r + CONTACT_MARGIN).astype(foot_xyz.dtype))
+    if "ground_ahead" in names:
+        hx, hy = obs.heading[..., 0], obs.heading[..., 1]
+        norm = xp.maximum(xp.hypot(hx, hy), 1e-6)
+        px = obs.pos[..., 0:1] + cfg.ahead * (hx / norm)[..., None]
+        py = obs.pos[..., 1:2] + cfg.ahead * (hy / norm)[..., None]
+        ahead = terrain.ground_height(world, drawn, px, py, xp)
+        below = terrain.ground_height(world, drawn, obs.pos[..., 0:1], obs.pos[..., 1:2], xp)
+        parts.append(xp.clip((ahead - below) / world.leg_b_length, -1.0, 1.0))
+    return xp.concatenate([a.astype(obs.pos.dtype) for a in parts], axis=-1)
+
+
 def step(
     world: World,
     ann_cfg: ann.ANNConfig,
@@ -77,14 +125,20 @@ def step(
     cpg_state: cpg.CPGState,
     obs: Observation,
     xp: Any = jnp,
+    extra: Any = None,
 ) -> tuple[cpg.CPGState, Any, Any]:
     """One control step, of one episode or (``ann.forward``'s layout) of a batch.
+
+    extra: the optional inputs (..., n_in - 7) (``sense``), or None for the paper's seven.
 
     Returns:
       new CPG state; ctrl (..., 12), target angles (rad) clipped to the actuator
       ranges; and the ANN outputs (..., 16) for analysis.
     """
-    out = ann.forward(ann_cfg, params, ann_inputs(world, ann_cfg, obs, xp), xp)
+    inputs = ann_inputs(world, ann_cfg, obs, xp)
+    if extra is not None:
+        inputs = xp.concatenate([inputs, extra], axis=-1)
+    out = ann.forward(ann_cfg, params, inputs, xp)
     feed, b = ann.cpg_params(out)
     cpg_state = cpg.step(cpg_cfg, cpg_state, feed, b, world.cfg.timestep, xp)
     lo, hi = world.model.actuator_ctrlrange.T.astype(out.dtype)

@@ -35,7 +35,7 @@ import mujoco.batch
 import numpy as np
 
 from quadstep._mjx import mjx
-from quadstep.core import ann, controller, native_rollout, rollout
+from quadstep.core import ann, controller, native_rollout, rollout, terrain
 
 if TYPE_CHECKING:
     from quadstep.core.analysis import Evaluation
@@ -81,7 +81,7 @@ class Native:
         m = world.model
         pairs = np.concatenate([m.pair_geom1, m.pair_geom2])
         self._cgeoms = np.union1d(pairs, np.nonzero((m.geom_contype | m.geom_conaffinity) != 0)[0])
-        self._step = jax.jit(jax.vmap(self._make_one(mx), in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
+        self._step = jax.jit(jax.vmap(self._make_one(mx), in_axes=(0,) * 9 + (None,)))
         self._mark = jax.jit(jax.vmap(self.rules.mark_unstable))
         self._summary = jax.jit(jax.vmap(self.rules.summary))
 
@@ -90,19 +90,27 @@ class Native:
         template = mjx.make_data(mx)
         cgeoms = jnp.asarray(self._cgeoms)
 
-        def one(params, cpg_state, ep, blew_up, sensordata, foot_xyz, gxpos, gxmat, i):
+        def one(params, cpg_state, ep, blew_up, sensordata, foot_xyz, gxpos, gxmat, drawn, i):
             """One episode's control step i: sensors (nsensordata,), foot sites (4, 3),
-            contact geoms' poses (n, 3) and (n, 9), all float32."""
+            contact geoms' poses (n, 3) and (n, 9), all float32; its terrain
+            (``terrain.TerrainParams`` of scalars) or None for the world's."""
             ep = rules.mark_unstable(ep, blew_up)
             obs = controller.observe(world, sensordata)
             d = template.replace(
                 geom_xpos=template.geom_xpos.at[cgeoms].set(gxpos),
                 geom_xmat=template.geom_xmat.at[cgeoms].set(gxmat.reshape(-1, 3, 3)),
             )
-            contact = mjx.collision(mx, d)._impl.contact
-            on_floor, on_step, foot_step_top = rules.contacts(contact.geom, contact.dist, contact.pos)
-            ep, r, active = rules.update(ep, obs, foot_xyz, foot_step_top, i)
-            new_cpg, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs)
+            m, step_x, step_top = mx, None, None
+            if drawn is not None:  # the contacts of this episode's terrain's boxes
+                m = terrain.apply(mx, world, drawn)
+                step_x, step_top = drawn.face_x, terrain.top(world, drawn, jnp)
+            contact = mjx.collision(m, d)._impl.contact
+            on_floor, on_step, foot_step_top = rules.contacts(
+                contact.geom, contact.dist, contact.pos, step_top
+            )
+            ep, r, active = rules.update(ep, obs, foot_xyz, foot_step_top, i, step_x)
+            extra = controller.sense(world, cfg.ann, obs, foot_xyz, drawn)
+            new_cpg, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs, extra=extra)
             if not record:
                 return new_cpg, ep, ctrl, None
             rec = rollout.step_record(obs, ctrl, cpg_state, out, r, active, foot_xyz, on_floor, on_step)
@@ -137,6 +145,16 @@ class Native:
                 f"({self.nsim}, {self.world.model.nq}): one start per simulation"
             )
         b, state, dt = self.batch, self._state, float(self.world.model.opt.timestep)
+        drawn = (
+            None
+            if starts.terrain is None
+            else terrain.TerrainParams(*(np.asarray(a) for a in starts.terrain))
+        )
+        if drawn is not None and np.shape(drawn.ratio) != (self.nsim,):
+            raise ValueError(
+                f"starts.terrain has shape {np.shape(drawn.ratio)}; this native batch needs ({self.nsim},)"
+            )
+        native_rollout.put_terrain(b, self.world, drawn)
         b.reset()
         state["qpos"][:] = qpos0
         b.forward()
@@ -158,7 +176,7 @@ class Native:
                 self._geom_xmat[:, geoms].astype(np.float32),
             )
             t0 = time.perf_counter()
-            cpg_state, ep, ctrl, rec = self._step(params, cpg_state, ep, blew_up, *inputs, np.int32(i))
+            cpg_state, ep, ctrl, rec = self._step(params, cpg_state, ep, blew_up, *inputs, drawn, np.int32(i))
             ctrl = np.asarray(ctrl)
             t1 = time.perf_counter()
             if self.record:

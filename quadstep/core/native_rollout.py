@@ -35,7 +35,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from quadstep.core import ann, controller, cpg, rollout
+from quadstep.core import ann, controller, cpg, rollout, terrain
 
 if TYPE_CHECKING:
     from quadstep.core.config import Config
@@ -109,6 +109,8 @@ class NativeRollout:
         if qpos0.shape != (k, world.model.nq):
             raise ValueError(f"starts.qpos has shape {qpos0.shape}; this batch runs ({k}, {world.model.nq})")
         b, state = self.batch, self._state
+        drawn = self._set_terrain(starts.terrain)
+        step_x = None if drawn is None else drawn.face_x
         b.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
         state["qpos"][:] = np.broadcast_to(qpos0, (p, k, qpos0.shape[1])).reshape(self.n, -1)
         b.forward()
@@ -128,8 +130,11 @@ class NativeRollout:
                 t0 = time.perf_counter()
                 obs = controller.observe(world, self._sensordata.astype(np.float32).reshape(p, k, -1))
                 foot_xyz = self._site_xpos[:, feet].astype(np.float32).reshape(p, k, 4, 3)
-                ep, _, _ = rules.update(ep, obs, foot_xyz, no_top, i)
-                cpg_state, ctrl, _ = controller.step(world, cfg.ann, cfg.cpg, params, cpg_state, obs, np)
+                ep, _, _ = rules.update(ep, obs, foot_xyz, no_top, i, step_x)
+                extra = controller.sense(world, cfg.ann, obs, foot_xyz, drawn, np)
+                cpg_state, ctrl, _ = controller.step(
+                    world, cfg.ann, cfg.cpg, params, cpg_state, obs, np, extra
+                )
                 ids = rules.running(ep).reshape(self.n) if self.freeze else None
                 prev = {f: a.copy() for f, a in state.items()}
                 self._ctrl[:] = ctrl.reshape(self.n, -1)
@@ -143,6 +148,31 @@ class NativeRollout:
         total = time.perf_counter() - t_run
         self.timing = {"controller": t_ctrl, "physics": t_phys, "host": total - t_ctrl - t_phys}
         return rules.summary(ep)
+
+    def _set_terrain(self, drawn: terrain.TerrainParams | None) -> terrain.TerrainParams | None:
+        """Give every simulation its start's terrain (K of them, each for the P genomes), or
+        the world's back; return the episodes' terrains ((P, K) each), None for the world's."""
+        if drawn is None:
+            put_terrain(self.batch, self.world, None)
+            return None
+        pk = terrain.TerrainParams(
+            *(np.broadcast_to(np.asarray(a, np.float32), (self.p, self.k)) for a in drawn)
+        )
+        put_terrain(self.batch, self.world, terrain.TerrainParams(*(a.reshape(self.n) for a in pk)))
+        return pk
+
+
+def put_terrain(batch: mujoco.batch.Batch, world: World, params: terrain.TerrainParams | None) -> None:
+    """Set each simulation's terrain (params (nsim,) each) as per-simulation model fields
+    (``terrain.model_fields``: the same fields, bit for bit, as that terrain's compiled
+    world); None: the world's own (the compiled fields back, where a run had drawn some)."""
+    if params is None:
+        if batch.expanded(terrain.FIELDS[0]) is not None:
+            for f in terrain.FIELDS:
+                batch.expand(f)[:] = getattr(world.model, f)
+        return
+    for f, values in terrain.model_fields(world, params).items():
+        batch.expand(f)[:] = values
 
 
 def physics_step(
@@ -191,8 +221,11 @@ def make_evaluate(engine: NativeRollout) -> Any:
 
     world, cfg = engine.world, engine.cfg
 
-    def host(genomes, qpos, x, v) -> rollout.Summary:
-        summary = engine.run(np.asarray(genomes), rollout.Start(qpos=qpos, cpg=cpg.CPGState(x, v)))
+    def host(genomes, qpos, x, v, *drawn) -> rollout.Summary:
+        start = rollout.Start(
+            qpos=qpos, cpg=cpg.CPGState(x, v), terrain=terrain.TerrainParams(*drawn) if drawn else None
+        )
+        summary = engine.run(np.asarray(genomes), start)
         return rollout.Summary(*(np.asarray(a, s.dtype) for a, s in zip(summary, shapes, strict=True)))
 
     one = rollout.EpisodeRules(world, cfg)  # one episode's summary, in JAX: its shapes and dtypes
@@ -202,6 +235,7 @@ def make_evaluate(engine: NativeRollout) -> Any:
     )
 
     def evaluate(mx, genomes, starts: rollout.Start) -> rollout.Summary:
-        return jax.pure_callback(host, shapes, genomes, starts.qpos, starts.cpg.x, starts.cpg.v)
+        drawn = () if starts.terrain is None else tuple(starts.terrain)
+        return jax.pure_callback(host, shapes, genomes, starts.qpos, starts.cpg.x, starts.cpg.v, *drawn)
 
     return evaluate

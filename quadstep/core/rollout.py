@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import mujoco
 
 from quadstep import constants as C
-from quadstep.core import ann, controller, cpg, fitness
+from quadstep.core import ann, controller, cpg, fitness, terrain
 from quadstep.core.world import World
 
 if TYPE_CHECKING:
@@ -50,6 +50,12 @@ class RolloutConfig:
       MJX scan, the engine on accelerators), "native" (``mujoco.batch`` with the
       controller in NumPy, ``quadstep.core.native_rollout``: the faster one on CPU)
       or "auto" (native on a CPU, mjx on a GPU or TPU).
+    random_terrain: draw every start's terrain (``quadstep.core.terrain``: the height
+      ratio uniform in [height_min, height_max], the first face's x uniform in
+      world.step_x +- step_x_noise) instead of the world's one; the rest of the terrain
+      (its kind, stairs, run, slope) is the world's.
+    height_min, height_max: the drawn height ratio's range (x leg B; stairs: each rise).
+    step_x_noise: the drawn face's offset from world.step_x, uniform in +-this (m).
     """
 
     episode_seconds: float = 15.0
@@ -60,13 +66,26 @@ class RolloutConfig:
     joint_noise_deg: float = 2.0
     aggregate: str = "min"
     engine: str = "auto"
+    random_terrain: bool = False
+    height_min: float = 0.1
+    height_max: float = 0.45
+    step_x_noise: float = 0.15
 
     def check(self) -> None:
         if self.engine not in ENGINES:
             raise ValueError(f"rollout.engine={self.engine!r}: choose one of {', '.join(ENGINES)}")
-        for name in ("episode_seconds", "cpg_init_scale", "yaw_noise_deg", "pos_noise", "joint_noise_deg"):
+        for name in (
+            "episode_seconds", "cpg_init_scale", "yaw_noise_deg", "pos_noise", "joint_noise_deg",
+            "height_min", "height_max", "step_x_noise",
+        ):  # fmt: skip
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"rollout.{name}={getattr(self, name)} must be a finite number")
+        if self.random_terrain and not (0 < self.height_min <= self.height_max and self.step_x_noise >= 0):
+            raise ValueError(
+                f"rollout.height_min={self.height_min}, height_max={self.height_max}, "
+                f"step_x_noise={self.step_x_noise}: random terrain needs 0 < height_min <= height_max "
+                "and step_x_noise >= 0"
+            )
         if not self.episode_seconds > 0:
             raise ValueError(f"rollout.episode_seconds={self.episode_seconds} must be > 0")
         if self.n_starts < 1:
@@ -98,10 +117,19 @@ def n_steps(cfg: Config) -> int:
 
 
 class Start(NamedTuple):
-    """One randomised start: qpos (nq,) and the CPG state (8, 2) x2."""
+    """One randomised start: qpos (nq,), the CPG state (8, 2) x2, and the episode's own
+    terrain (``terrain.TerrainParams`` of scalars) or None for the world's."""
 
     qpos: jax.Array
     cpg: cpg.CPGState
+    terrain: terrain.TerrainParams | None = None
+
+
+TERRAIN_KEY = 2
+"""``fold_in`` tag of a start set's key for its terrains: a set's starts are what they were
+before terrains were drawn, and its terrains are its own (held-out starts, held-out
+terrains).  Not 1: ``evolve.run_starts`` folds 1 into the validation key for the
+confirmation starts."""
 
 
 def sample_starts(world: World, cfg: Config, key: jax.Array, n: int) -> Start:
@@ -117,7 +145,10 @@ def sample_starts(world: World, cfg: Config, key: jax.Array, n: int) -> Start:
     qpos = jnp.tile(qpos0, (n, 1))
     qpos = qpos.at[:, 0:2].add(xy).at[:, 3:7].set(quat).at[:, 7:].add(dq)
     cpgs = jax.vmap(lambda k: cpg.init(k, r.cpg_init_scale))(jax.random.split(k_cpg, n))
-    return Start(qpos, cpgs)
+    if not r.random_terrain:
+        return Start(qpos, cpgs)
+    k_terrain = jax.random.fold_in(key, TERRAIN_KEY)
+    return Start(qpos, cpgs, terrain.sample(k_terrain, world.cfg, r, n))
 
 
 class Summary(NamedTuple):
@@ -309,7 +340,7 @@ class EpisodeRules:
         self.fcfg = cfg.fitness
         self.feet = xp.asarray(world.foot_geoms)
         self.floor = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0])
-        self.step = int(world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.STEP_GEOM])[0])
+        self.terrain_geoms = xp.asarray(world.terrain_geoms)  # the step, and stairs or a ramp
         self.foot_sites = world.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)
         self.goal_xy = xp.asarray(world.goal[:2], xp.float32)
         self.step_x = world.cfg.step_x
@@ -336,7 +367,7 @@ class EpisodeRules:
         )
 
     def contacts(
-        self, geom: jax.Array, dist: jax.Array, pos: jax.Array
+        self, geom: jax.Array, dist: jax.Array, pos: jax.Array, step_top: Any = None
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Which feet touch what, from the contact slots the physics filled.
 
@@ -344,17 +375,20 @@ class EpisodeRules:
           geom (ncon, 2): each slot's geom ids (read every step: with MJX's
             ``max_contact_points`` the slots hold the deepest contacts, not fixed pairs).
           dist (ncon,): signed distance (m), <= 0 touching.  pos (ncon, 3): contact point (m).
+          step_top: the episode's top height (m), () (a drawn terrain); None: the world's.
 
         Returns:
           (on_floor, on_step, on_step_top), each (4,) bool per foot: touching the
-          floor, touching the step, touching the step's top (the contact point
-          within a quarter of the foot's radius of the top's height).
+          floor, touching the terrain (the step, a stair, the ramp), touching the top
+          (the contact point within a quarter of the foot's radius of the top's height).
         """
         touching = dist <= 0.0
-        top = pos[:, 2] > self.step_top - 0.25 * self.foot_r
+        step_top = self.step_top if step_top is None else step_top
+        top = pos[:, 2] > step_top - 0.25 * self.foot_r
         foot = (geom[:, :1] == self.feet) | (geom[:, 1:] == self.feet)  # (ncon, 4)
         with_floor = ((geom == self.floor).any(axis=1) & touching)[:, None] & foot
-        with_step = ((geom == self.step).any(axis=1) & touching)[:, None] & foot
+        on_terrain = (geom[:, :, None] == self.terrain_geoms).any(axis=(1, 2))
+        with_step = (on_terrain & touching)[:, None] & foot
         return with_floor.any(axis=0), with_step.any(axis=0), (with_step & top[:, None]).any(axis=0)
 
     def update(
@@ -364,12 +398,14 @@ class EpisodeRules:
         foot_xyz: jax.Array,
         foot_step_top: jax.Array,
         i: jax.Array,
+        step_x: Any = None,
     ) -> tuple[Episode, jax.Array, jax.Array]:
         """Score control step i (int32) and advance the bookkeeping.
 
         Args:
           ep: the bookkeeping so far.
           obs: the sensors.  foot_xyz (4, 3): foot sites (m).  foot_step_top (4,).
+          step_x: the episode's first face (m), () (a drawn terrain); None: the world's.
 
         Returns:
           (new bookkeeping, reward r of eq 9 for this step, active: the episode
@@ -397,7 +433,8 @@ class EpisodeRules:
             r = xp.where(reached & alive, fcfg.cap, r)
 
         # Feet: beyond the step face; first touch of the step's top.
-        crossed = ep.crossed | (active[..., None] & (foot_xyz[..., 0] > self.step_x + self.foot_r))
+        beyond = self.step_x + self.foot_r if step_x is None else xp.asarray(step_x)[..., None] + self.foot_r
+        crossed = ep.crossed | (active[..., None] & (foot_xyz[..., 0] > beyond))
         first_top = (ep.foot_on_step < 0) & foot_step_top & active[..., None]
         new = Episode(
             fitness=ep.fitness + r,
@@ -467,6 +504,10 @@ def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..
     def rollout(mx, genome: jax.Array, start: Start):
         params = ann.unflatten(cfg.ann, genome)
         dtype = template.qpos.dtype
+        step_x = step_top = None
+        if start.terrain is not None:  # this episode's own terrain: new values of the model's fields
+            mx = terrain.apply(mx, world, start.terrain)
+            step_x, step_top = start.terrain.face_x, terrain.top(world, start.terrain, jnp)
         data = template.replace(qpos=start.qpos.astype(dtype))
         data = mjx.forward(mx, data)
         carry0 = _Carry(data=data, cpg=start.cpg, episode=rules.init(dtype))
@@ -475,11 +516,14 @@ def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..
             d = c.data
             obs = controller.observe(world, d.sensordata)
             contact = d._impl.contact
-            on_floor, on_step, foot_step_top = rules.contacts(contact.geom, contact.dist, contact.pos)
+            on_floor, on_step, foot_step_top = rules.contacts(
+                contact.geom, contact.dist, contact.pos, step_top
+            )
             foot_xyz = d.site_xpos[rules.foot_sites]
-            ep, r, active = rules.update(c.episode, obs, foot_xyz, foot_step_top, i)
+            ep, r, active = rules.update(c.episode, obs, foot_xyz, foot_step_top, i, step_x)
 
-            cpg_state, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, c.cpg, obs)
+            extra = controller.sense(world, cfg.ann, obs, foot_xyz, start.terrain)
+            cpg_state, ctrl, out = controller.step(world, cfg.ann, cfg.cpg, params, c.cpg, obs, extra=extra)
             nd = mjx.step(mx, d.replace(ctrl=ctrl.astype(dtype)))
             # Unstable physics is contained: a step that leaves the state non-finite
             # or past sane bounds is discarded, and the episode stops there.

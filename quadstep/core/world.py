@@ -1,8 +1,9 @@
-"""The MuJoCo world: the quadruped, the step and the goal, compiled from MJCF.
+"""The MuJoCo world: the quadruped, the terrain and the goal, compiled from MJCF.
 
-``load(cfg)`` reads ``assets/mjcf/scene.xml`` (or ``cfg.mjcf``), sizes and places
-the step and the goal from the config, and compiles it.  The step's height is
-``cfg.step_height_ratio`` times leg B's length, where the length is measured in
+``load(cfg)`` reads ``assets/mjcf/scene.xml`` (or ``cfg.mjcf``), builds the terrain
+(``cfg.terrain``: the paper's step by default, or stairs, or a slope before the step;
+``quadstep.core.terrain``), places the goal on its top, and compiles it.  The step's
+height is ``cfg.step_height_ratio`` times leg B's length, where the length is measured in
 the compiled model (joint 3's anchor to the foot centre), so the paper's "one
 quarter of leg B" holds whatever leg the MJCF describes.
 """
@@ -13,6 +14,7 @@ import dataclasses
 import functools
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +23,7 @@ import mujoco
 import numpy as np
 
 from quadstep import constants as C
+from quadstep.core import terrain as terrain_mod
 from quadstep.errors import WorldError
 
 
@@ -30,10 +33,12 @@ class WorldConfig:
 
     Attributes:
       mjcf: scene file; empty for the packaged ``assets/mjcf/scene.xml``.
-      step_height_ratio: step height / leg B length (the paper: 1/4).
-      step_x: x of the step's front face (m); the creature starts at x = 0.
-      step_depth, step_width: extent of the step platform along x and y (m).
-      goal_x, goal_y: the goal, on top of the step (m).
+      step_height_ratio: step height / leg B length (the paper: 1/4); with stairs, each
+        stair's rise; with a slope, the step's height above the ramp's top.
+      step_x: x of the step's front face (m), the first stair's with stairs; the creature
+        starts at x = 0.
+      step_depth, step_width: extent of the step platform (the top) along x and y (m).
+      goal_x, goal_y: the goal, on the top (m).
       goal_radius: the torso within this horizontal distance of the goal has
         reached it (m): the torso centre within 0.25 m puts its head over the goal
         (the torso is 0.4 m long).
@@ -49,6 +54,12 @@ class WorldConfig:
         contacts that touch).
       joint_limits: keep the joint range constraints (the servo targets are
         already clipped to the ranges, so they bind only under large loads).
+      terrain: "step" (the paper's), "stairs" or "slope" (``terrain.KINDS``; see
+        ``quadstep.core.terrain``).
+      stairs: with "stairs", how many (the last is the top).
+      stair_run: with "stairs", each stair's depth but the top's (m).
+      slope_deg, slope_length: with "slope", the ramp's angle (deg) and the length of
+        ground it covers before the step (m).
     """
 
     mjcf: str = ""
@@ -65,6 +76,11 @@ class WorldConfig:
     solver: str = "newton"
     max_contacts: int = 0
     joint_limits: bool = True
+    terrain: str = "step"
+    stairs: int = 3
+    stair_run: float = 0.3
+    slope_deg: float = 10.0
+    slope_length: float = 0.5
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
@@ -80,7 +96,7 @@ class World:
       cfg: the config it was built from.
       model: the compiled MuJoCo model.
       leg_b_length: joint 3 to foot centre (m).
-      step_height: top of the step above the floor (m).
+      step_height: the top (the step's, the last stair's) above the floor (m).
       start_pos: torso start position (3,) (m).
       sensor: name -> slice into sensordata.
     """
@@ -116,6 +132,16 @@ class World:
         return _read_only(
             np.concatenate([np.arange(self.sensor[n].start, self.sensor[n].stop) for n in C.J1_NAMES])
         )
+
+    @functools.cached_property
+    def terrain_geoms(self) -> np.ndarray:
+        """Geom ids (n,) of the terrain's boxes, in ``terrain.layout``'s order (the top last)."""
+        return _read_only(self.ids(mujoco.mjtObj.mjOBJ_GEOM, terrain_mod.geom_names(self.cfg)))
+
+    @functools.cached_property
+    def terrain_sites(self) -> np.ndarray:
+        """Site ids (2,) of the first face's foot and the goal, the sites a terrain moves."""
+        return _read_only(self.ids(mujoco.mjtObj.mjOBJ_SITE, (C.STEP_EDGE_SITE, C.GOAL_SITE)))
 
     @property
     def foot_geoms(self) -> np.ndarray:
@@ -155,6 +181,13 @@ MAX_EXTENT = 1000.0
 radius.  MJX computes in float32 (about 7 digits), so a longer world would lose the
 fraction of a millimetre that a foot's contact with the step's edge needs."""
 
+REACH_RATIO = 0.9
+"""A step (or stair) higher than this x leg B is above the hips: a world may have one, but
+the legs cannot reach its top (``load`` warns)."""
+
+MAX_SLOPE_DEG = 45.0
+"""The steepest slope (deg): beyond it a foot slides on the friction of any floor."""
+
 MIN_SIZE = 1e-3
 """The smallest height, width and depth of the step (m): below a millimetre it is no step
 (and MuJoCo refuses a size that rounds to 0)."""
@@ -175,17 +208,36 @@ def check(cfg: WorldConfig) -> None:
             f"world.step_height_ratio={cfg.step_height_ratio} must be > 0 "
             "(the step's height as a fraction of leg B; the paper uses 0.25)."
         )
-    if cfg.step_height_ratio > 0.9:
+    if cfg.terrain not in terrain_mod.KINDS:
+        raise WorldError(f"world.terrain={cfg.terrain!r}: choose one of {', '.join(terrain_mod.KINDS)}")
+    if cfg.terrain == "stairs" and not (cfg.stairs >= 1 and cfg.stair_run >= MIN_SIZE):
         raise WorldError(
-            f"world.step_height_ratio={cfg.step_height_ratio}: a step that high "
-            "(> 0.9 leg B) is above the hips; the legs cannot reach its top."
+            f"world.stairs={cfg.stairs}, world.stair_run={cfg.stair_run}: stairs need at least one "
+            f"stair and a run of at least {MIN_SIZE:g} m"
         )
-    if not cfg.step_x > 0.3:
-        raise WorldError(f"world.step_x={cfg.step_x} must be > 0.3 m (in front of the torso)")
-    if not cfg.goal_x > cfg.step_x:
-        raise WorldError(f"world.goal_x={cfg.goal_x} must lie beyond the step (step_x={cfg.step_x})")
-    if cfg.goal_x >= cfg.step_x + cfg.step_depth:
-        raise WorldError("world.goal_x must lie on the step: < step_x + step_depth")
+    if cfg.terrain == "slope" and not (0 < cfg.slope_deg <= MAX_SLOPE_DEG and cfg.slope_length >= MIN_SIZE):
+        raise WorldError(
+            f"world.slope_deg={cfg.slope_deg}, world.slope_length={cfg.slope_length}: a slope rises "
+            f"by more than 0 and at most {MAX_SLOPE_DEG:g} deg, over at least {MIN_SIZE:g} m"
+        )
+    start = cfg.step_x - (cfg.slope_length if cfg.terrain == "slope" else 0.0)
+    if not start > 0.3:
+        what = (
+            "world.step_x - world.slope_length (where the slope begins)"
+            if cfg.terrain == "slope"
+            else "world.step_x"
+        )
+        raise WorldError(f"{what} = {start:g} m must be > 0.3 m (in front of the torso)")
+    top_x = cfg.step_x + (cfg.stairs - 1) * cfg.stair_run if cfg.terrain == "stairs" else cfg.step_x
+    if not cfg.goal_x > top_x:
+        where = (
+            f"the top stair's face (x = {top_x:g} m)"
+            if cfg.terrain == "stairs"
+            else f"the step (step_x={cfg.step_x})"
+        )
+        raise WorldError(f"world.goal_x={cfg.goal_x} must lie beyond {where}: the goal is on the top")
+    if cfg.goal_x >= top_x + cfg.step_depth:
+        raise WorldError("world.goal_x must lie on the top: < its face's x + world.step_depth")
     for name in ("step_depth", "step_width"):
         if not getattr(cfg, name) >= MIN_SIZE:
             raise WorldError(f"world.{name}={getattr(cfg, name)} must be >= {MIN_SIZE:g} m (the step's size)")
@@ -193,7 +245,16 @@ def check(cfg: WorldConfig) -> None:
         raise WorldError(
             f"world.goal_y={cfg.goal_y} must lie on the step: |goal_y| < step_width / 2 = {cfg.step_width / 2:g}"
         )
-    for name in ("step_x", "step_depth", "step_width", "goal_x", "goal_y", "goal_radius"):
+    for name in (
+        "step_x",
+        "step_depth",
+        "step_width",
+        "goal_x",
+        "goal_y",
+        "goal_radius",
+        "stair_run",
+        "slope_length",
+    ):
         if abs(getattr(cfg, name)) > MAX_EXTENT:
             raise WorldError(
                 f"world.{name}={getattr(cfg, name)} is too far: world lengths must be within "
@@ -209,8 +270,39 @@ def check(cfg: WorldConfig) -> None:
         raise WorldError(f"world.max_contacts={cfg.max_contacts} must be >= 0 (0: one per contact pair)")
 
 
+def _build_terrain(spec: mujoco.MjSpec, cfg: WorldConfig, leg_b: float) -> float:
+    """Size and place the terrain's boxes (adding the stairs or the ramp, with their contact
+    pairs with the feet) and the step-edge and goal sites, from ``terrain.layout``; return
+    the top's height (m)."""
+    step = spec.geom(C.STEP_GEOM)
+    if step is None:
+        raise WorldError(f"the MJCF has no geom named {C.STEP_GEOM!r}")
+    for name in (C.STEP_EDGE_SITE, C.GOAL_SITE):
+        if spec.site(name) is None:
+            raise WorldError(f"the MJCF has no site named {name!r} (see constants.py)")
+    lay = terrain_mod.layout(cfg, leg_b, cfg.step_height_ratio, cfg.step_x)
+    names = terrain_mod.geom_names(cfg)
+    for name in names[:-1]:  # stairs or the ramp, before the top, built like the step
+        if spec.geom(name) is not None:
+            raise WorldError(f"the MJCF already has a geom named {name!r}, which world.terrain builds")
+        g = spec.worldbody.add_geom(
+            name=name, type=mujoco.mjtGeom.mjGEOM_BOX, contype=0, conaffinity=0, material=step.material
+        )
+        if name == C.RAMP_GEOM:
+            g.quat = terrain_mod.ramp_quat(cfg)
+        for foot in C.FOOT_GEOMS:
+            spec.add_pair(geomname1=foot, geomname2=name)
+    for name, size, pos in zip(names, lay.size, lay.pos, strict=True):
+        spec.geom(name).size = size.tolist()
+        spec.geom(name).pos = pos.tolist()
+    spec.site(C.STEP_EDGE_SITE).pos = lay.edge.tolist()
+    spec.site(C.GOAL_SITE).pos = lay.goal.tolist()
+    spec.site(C.GOAL_SITE).size = [cfg.goal_radius, 0.002, 0.0]
+    return float(lay.top)
+
+
 def load(cfg: WorldConfig | None = None) -> World:
-    """Build the world: parse the MJCF, place step and goal, compile."""
+    """Build the world: parse the MJCF, build the terrain, place the goal on its top, compile."""
     cfg = cfg or WorldConfig()
     check(cfg)
     spec = _spec(mjcf_path(cfg))
@@ -226,17 +318,13 @@ def load(cfg: WorldConfig | None = None) -> World:
             f"(leg B is {leg_b:.3g} m): it must be >= {MIN_SIZE:g} m"
         )
 
-    step = spec.geom(C.STEP_GEOM)
-    if step is None:
-        raise WorldError(f"the MJCF has no geom named {C.STEP_GEOM!r}")
-    for name in (C.STEP_EDGE_SITE, C.GOAL_SITE):
-        if spec.site(name) is None:
-            raise WorldError(f"the MJCF has no site named {name!r} (see constants.py)")
-    step.size = [cfg.step_depth / 2, cfg.step_width / 2, height / 2]
-    step.pos = [cfg.step_x + cfg.step_depth / 2, 0.0, height / 2]
-    spec.site(C.STEP_EDGE_SITE).pos = [cfg.step_x, 0.0, 0.0]
-    spec.site(C.GOAL_SITE).pos = [cfg.goal_x, cfg.goal_y, height]
-    spec.site(C.GOAL_SITE).size = [cfg.goal_radius, 0.002, 0.0]
+    if cfg.step_height_ratio > REACH_RATIO:
+        warnings.warn(
+            f"world.step_height_ratio={cfg.step_height_ratio}: a step (or stair) higher than "
+            f"{REACH_RATIO:g} x leg B is above the hips; the legs cannot reach its top",
+            stacklevel=2,
+        )
+    top = _build_terrain(spec, cfg, leg_b)
     spec.option.timestep = cfg.timestep
     spec.option.iterations = cfg.iterations
     spec.option.ls_iterations = cfg.ls_iterations
@@ -268,7 +356,7 @@ def load(cfg: WorldConfig | None = None) -> World:
         cfg=cfg,
         model=model,
         leg_b_length=leg_b,
-        step_height=height,
+        step_height=top,
         start_pos=model.body_pos[torso].copy(),
         sensor=sensor,
     )

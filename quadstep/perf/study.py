@@ -27,6 +27,9 @@
   engine's training step over it.
 * **scaling**: rows over population (short episodes) and over episode length
   (memory must not grow with it).
+* **terrain** (``--terrain``): the training step with a terrain drawn per episode
+  (``rollout.random_terrain``: new values of the model's fields, the same compiled code)
+  beside the fixed step, in each engine, timed round-robin in one group.
 
 env-steps/s counts every episode's every step (population x starts x steps /
 seconds): both engines run all of them.  Nothing here is asserted; the figures
@@ -70,6 +73,7 @@ class BenchSettings:
     scaling_seconds: episode lengths (s) of the episode-length rows.
     n_devices: MJX devices (None: all).  nthread: native threads (0: one per core).
     native, profile: also time the native peer, and the physics-only rows.
+    terrain: also time the drawn-terrain rows beside the fixed step.
     cache_dir: persistent compilation cache (None: a fresh temporary one, so that 'cold' is cold).
     """
 
@@ -82,6 +86,7 @@ class BenchSettings:
     nthread: int = 0
     native: bool = True
     profile: bool = True
+    terrain: bool = False
     cache_dir: str | None = None
 
 
@@ -108,6 +113,8 @@ def run(s: BenchSettings, log: Log = print) -> dict[str, Any]:
     log(report.machine_line(res["machine"], jax.__version__))
     log(report.generation_line(s.cfg, rollout.n_steps(s.cfg), s.repeats))
     res.update(_main_rows(world, s, cache_dir, log))
+    if s.terrain:
+        res["terrain"] = _terrain_rows(world, s, log)
     res["scaling"] = _scaling(world, s, log)
     res["machine"]["load_avg_at_end"] = [round(x, 2) for x in os.getloadavg()]
     if tmp is not None:
@@ -210,3 +217,26 @@ def _scaling_row(world: World, cfg: Config, key: str, value: float, s: BenchSett
         r[key] = value
     log(report.scaling_line(key, value, rows))
     return rows
+
+
+def _terrain_rows(world: World, s: BenchSettings, log: Log) -> dict[str, Any]:
+    """Each engine's training step on the fixed step and with a terrain drawn per episode,
+    timed round-robin together; the rows and drawn over fixed (env-steps/s), logged."""
+    from quadstep.core import config as config_mod
+
+    drawn_cfg = config_mod.replace(s.cfg, {"rollout.random_terrain": True})
+    engines = ("mjx", "native") if s.native else ("mjx",)
+    items = []
+    for engine in engines:
+        for name, cfg in (("fixed step", s.cfg), ("drawn terrain", drawn_cfg)):
+            t = prepare_generation(world, cfg, s.n_devices, engine)
+            items.append(t._replace(name=f"{engine}, {name}"))
+    rows = measure(items, s.repeats)
+    log("\nper-episode terrain (a step height and place drawn for every episode) beside the fixed step:")
+    ratios = {}
+    for engine in engines:
+        fixed, drawn = (r for r in rows if r["engine"].startswith(engine + ","))
+        ratios[engine] = drawn["env_steps_per_s"] / fixed["env_steps_per_s"]
+        log(report.row_line(f"  {fixed['engine']}", fixed))
+        log(report.row_line(f"  {drawn['engine']}", drawn) + f"  drawn/fixed {ratios[engine]:.3f}")
+    return {"rows": rows, "drawn_over_fixed": ratios}

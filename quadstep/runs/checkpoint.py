@@ -235,6 +235,19 @@ def read(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
+def _as_today(saved: dict) -> dict:
+    """A checkpoint's config dict with the fields added since filled in (the values its run
+    was made with: ``config.from_saved_dict``), as ``config.to_dict`` writes one today; the
+    dict as it is where it does not read as a config (the diff then names what differs)."""
+    from quadstep.core import config
+    from quadstep.errors import ConfigError
+
+    try:
+        return config.to_dict(config.from_saved_dict(saved))
+    except (ConfigError, AttributeError, TypeError):
+        return saved
+
+
 def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
     """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
     from quadstep.core import config
@@ -253,7 +266,7 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
             "resume it with those (uv sync --frozen at that commit) or start a new run"
         )
     if meta.get("config_hash") != config.digest(cfg_dict) and (
-        diff := config.diff(meta.get("config", {}), cfg_dict, ignore=config.RESUMABLE)
+        diff := config.diff(_as_today(meta.get("config", {})), cfg_dict, ignore=config.RESUMABLE)
     ):
         shown = "; ".join(diff[:5]) + (f"; ... ({len(diff)} keys)" if len(diff) > 5 else "")
         raise CheckpointError(

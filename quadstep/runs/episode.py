@@ -11,6 +11,7 @@ episode with what it means (``figures``, ``report``) and how to look at it
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,8 @@ class Episode:
       trajectory: ``rollout.Trajectory`` of numpy arrays with leading axis T steps.
       dt: seconds per step.  compute_s: wall-clock seconds the episode took to compute
         (compiling included).
+      terrain: the episode's drawn terrain (``terrain.TerrainParams`` of scalars; a run
+        with ``rollout.random_terrain``), or None for the run's world.
     """
 
     run: Run
@@ -53,6 +56,17 @@ class Episode:
     trajectory: Trajectory
     dt: float
     compute_s: float
+    terrain: Any = None
+
+    @functools.cached_property
+    def world(self) -> Any:
+        """The world the episode walked: the run's, or its drawn terrain's own compiled world."""
+        if self.terrain is None:
+            return self.run.world
+        from quadstep.core import terrain
+        from quadstep.core import world as world_mod
+
+        return world_mod.load(terrain.alone(self.run.cfg.world, self.terrain))
 
     @property
     def success(self) -> bool:
@@ -65,7 +79,7 @@ class Episode:
         """What the evaluate command prints, as a dict (episode.json); times in s, distances in m."""
         from quadstep.core import success
 
-        s, dt, t, world = self.summary, self.dt, self.trajectory, self.run.world
+        s, dt, t, world = self.summary, self.dt, self.trajectory, self.world
         to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
         # while the episode ran: a creature that fell may still tumble over the face afterwards
         past_face = np.nonzero((t.pos[:, 0] > world.cfg.step_x) & t.active)[0]
@@ -102,9 +116,7 @@ class Episode:
         path.parent.mkdir(parents=True, exist_ok=True)
         verdict = "succeeds" if self.success else "does not succeed"
         title = f"Torso path, {self.starts} start {self.start}: {verdict}"
-        return plots.path_top_view(
-            self.run.world, self.trajectory.pos, self.trajectory.active, path, title=title
-        )
+        return plots.path_top_view(self.world, self.trajectory.pos, self.trajectory.active, path, title=title)
 
     def plots(self, out: str | Path | None = None) -> list[Path]:
         """Every plot of the episode in directory ``out``: path, joint2 (paper Fig. 3), cpg,
@@ -113,7 +125,7 @@ class Episode:
 
         out = Path(out) if out is not None else self.default_dir()
         out.mkdir(parents=True, exist_ok=True)
-        t, w, dt = self.trajectory, self.run.world, self.dt
+        t, w, dt = self.trajectory, self.world, self.dt
         return [
             self.plot_path(out / "path.png"),
             plots.joint2_angles(t.qpos_joints, t.active, out / "joint2.png", dt),
@@ -139,7 +151,7 @@ class Episode:
         path = Path(path) if path is not None else self.default_dir() / "episode.mp4"
         path.parent.mkdir(parents=True, exist_ok=True)
         return video.episode_video(
-            self.run.world,
+            self.world,
             self.trajectory.qpos,
             path,
             cfg=cfg or self.run.cfg.video,
@@ -214,9 +226,10 @@ def run_episode(
         ev = native.evaluate(run.world, run.cfg, g, one, record=True)
     took = time.perf_counter() - t0
     first = lambda x: np.asarray(x)[0]  # noqa: E731
+    drawn = None if one.terrain is None else jax.tree.map(first, one.terrain)
     return Episode(
         run, g, source, engine, starts, start,
-        jax.tree.map(first, ev.summary), jax.tree.map(first, ev.trajectory), run.dt, took,
+        jax.tree.map(first, ev.summary), jax.tree.map(first, ev.trajectory), run.dt, took, drawn,
     )  # fmt: skip
 
 

@@ -1,0 +1,262 @@
+"""Terrain: the builder, terrains drawn per episode in both engines, their keys, the inputs."""
+
+import dataclasses
+import math
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+from quadstep import constants as C
+from quadstep.core import ann, config, controller, evolve, native_rollout, rollout, terrain
+from quadstep.core import world as world_mod
+from quadstep.errors import ConfigError
+
+STAIRS = {"world.terrain": "stairs", "world.goal_x": 1.6}
+SLOPE = {"world.terrain": "slope", "world.step_x": 1.0, "world.goal_x": 1.5}
+KINDS = [("step", {}), ("stairs", STAIRS), ("slope", SLOPE)]
+
+
+def _cfg(updates=None, **kw):
+    return config.replace(config.default_config(), {**(updates or {}), **kw})
+
+
+def _ray_height(w, x, y=0.5):
+    """The ground's height under (x, y), by a ray cast down on the compiled model."""
+    d = mujoco.MjData(w.model)
+    mujoco.mj_forward(w.model, d)
+    geom = np.zeros(1, np.int32)
+    return 2.0 - mujoco.mj_ray(w.model, d, np.array([x, y, 2.0]), np.array([0, 0, -1.0]), None, 1, -1, geom)
+
+
+@pytest.mark.parametrize("kind,updates", KINDS)
+def test_the_goal_is_on_the_top_and_the_layout_is_the_compiled_model(kind, updates):
+    cfg = _cfg(updates)
+    w = world_mod.load(cfg.world)
+    m = w.model
+    top = w.terrain_geoms[-1]
+    assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, top) == C.STEP_GEOM
+    assert w.step_height == pytest.approx(m.geom_pos[top, 2] + m.geom_size[top, 2])
+    assert w.goal[2] == w.step_height
+    assert m.geom_pos[top, 0] - m.geom_size[top, 0] < w.goal[0] < m.geom_pos[top, 0] + m.geom_size[top, 0]
+    assert _ray_height(w, w.goal[0]) == pytest.approx(w.step_height)
+    # every terrain box has a contact pair with every foot
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2, strict=True)}
+    assert {frozenset((int(f), int(g))) for f in w.foot_geoms for g in w.terrain_geoms} <= pairs
+    # what a drawn terrain relies on: the fields computed for the config's own terrain are
+    # the compiled ones, bit for bit
+    own = terrain.TerrainParams(cfg.world.step_height_ratio, cfg.world.step_x)
+    for f, v in terrain.model_fields(w, own).items():
+        np.testing.assert_array_equal(v, getattr(m, f), err_msg=f)
+    # the controller's map of the ground is the compiled ground
+    for x in np.linspace(0.4, 2.0, 33):
+        assert terrain.ground_height(w, None, x, 0.5) == pytest.approx(_ray_height(w, x), abs=1e-9)
+
+
+def test_stairs_rise_a_quarter_of_leg_b_each():
+    w = world_mod.load(_cfg(STAIRS).world)
+    rise = w.leg_b_length / 4
+    assert [_ray_height(w, x) for x in (0.55, 0.75, 1.05, 1.4)] == pytest.approx(
+        [0, rise, 2 * rise, 3 * rise]
+    )
+    assert w.step_height == pytest.approx(3 * rise)
+
+
+def test_the_slope_rises_at_its_angle_then_the_step():
+    cfg = _cfg(SLOPE)
+    w = world_mod.load(cfg.world)
+    tan = math.tan(math.radians(cfg.world.slope_deg))
+    for x in (0.6, 0.75, 0.95):
+        assert _ray_height(w, x) == pytest.approx((x - 0.5) * tan, abs=1e-9)
+    assert w.step_height == pytest.approx(0.5 * tan + w.leg_b_length / 4)
+
+
+@pytest.mark.parametrize(
+    "updates,msg",
+    [
+        ({"world.terrain": "stairs"}, "beyond the top stair's face"),  # the goal inside the last stair
+        ({"world.goal_x": 0.5}, "beyond the step"),
+        ({"world.terrain": "slope"}, "where the slope begins"),
+        ({**SLOPE, "world.slope_deg": 60.0}, "at most 45"),
+        ({"world.terrain": "hill"}, "choose one of step, stairs, slope"),
+        ({**STAIRS, "world.stairs": 0}, "at least one stair"),
+        ({"rollout.random_terrain": True, "rollout.step_x_noise": 0.4}, "makes no world"),
+        ({"rollout.random_terrain": True, "rollout.height_min": 0.0}, "0 < height_min"),
+        ({"ann.inputs": "pitch,sonar"}, "unknown input 'sonar'"),
+    ],
+)
+def test_impossible_terrain_is_a_clear_error(updates, msg):
+    with pytest.raises(ConfigError, match=msg):
+        config.validate(_cfg(updates))
+
+
+def test_a_step_above_the_hips_is_built_with_a_warning():
+    with pytest.warns(UserWarning, match="cannot reach"):
+        w = world_mod.load(world_mod.WorldConfig(step_height_ratio=1.2))
+    assert w.step_height == pytest.approx(1.2 * w.leg_b_length)
+
+
+def test_the_papers_world_draws_no_terrain_and_drawing_keeps_the_starts():
+    base = _cfg()
+    w = world_mod.load(base.world)
+    plain = rollout.sample_starts(w, base, jax.random.key(3), 5)
+    drawn = rollout.sample_starts(w, _cfg({"rollout.random_terrain": True}), jax.random.key(3), 5)
+    assert plain.terrain is None
+    for a, b in zip(
+        jax.tree.leaves((plain.qpos, plain.cpg)), jax.tree.leaves((drawn.qpos, drawn.cpg)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    r, x = np.asarray(drawn.terrain.ratio), np.asarray(drawn.terrain.face_x)
+    assert ((0.1 <= r) & (r <= 0.45)).all() and (np.abs(x - 0.6) <= 0.15 + 1e-6).all()
+    assert len(set(r.tolist())) == 5
+
+
+def test_terrain_keys_never_meet_training_keys():
+    keys = evolve.run_keys(0)
+    named = {"init": keys.init, "train": keys.train, "heldout": keys.heldout, "validation": keys.validation}
+    named["confirmation"] = jax.random.fold_in(keys.validation, 1)
+    for g in range(200):
+        named.update(zip((f"ask{g}", f"starts{g}", f"tell{g}"), evolve.generation_keys(keys, g), strict=True))
+    start_sets = [
+        n for n in named if n.startswith("starts") or n in ("heldout", "validation", "confirmation")
+    ]
+    for n in start_sets:
+        named[f"terrain of {n}"] = jax.random.fold_in(named[n], rollout.TERRAIN_KEY)
+    data = {tuple(np.asarray(jax.random.key_data(k)).tolist()) for k in named.values()}
+    assert len(data) == len(named)
+    cfg = _cfg({"rollout.random_terrain": True})
+    w = world_mod.load(cfg.world)
+    held = evolve.run_starts(w, cfg, 0, "heldout").terrain
+    train = [evolve.run_starts(w, cfg, 0, "training", g).terrain for g in range(50)]
+    seen = {float(v) for t in train for v in np.asarray(t.ratio)}
+    assert not seen & {float(v) for v in np.asarray(held.ratio)}
+
+
+def _walker(cfg, n=1, scale=0.05):
+    """Genomes around the prior (a creature that walks from the start), (n, n_genes)."""
+    noise = np.asarray(jax.random.normal(jax.random.key(11), (n, cfg.ann.n_genes)), np.float32)
+    return np.asarray(ann.prior_mean(cfg.ann), np.float32) + scale * noise
+
+
+def _alone(cfg, ratio, face_x):
+    """The config of one drawn terrain as the world's own."""
+    world = dataclasses.replace(cfg.world, step_height_ratio=float(ratio), step_x=float(face_x))
+    return dataclasses.replace(
+        cfg, world=world, rollout=dataclasses.replace(cfg.rollout, random_terrain=False)
+    )
+
+
+@pytest.mark.parametrize("kind,updates", [KINDS[0], KINDS[1]])
+def test_drawn_terrains_run_natively_as_each_terrain_alone(kind, updates):
+    cfg = _cfg(
+        updates,
+        **{
+            "rollout.random_terrain": True,
+            "rollout.episode_seconds": 4.0,
+            "ann.inputs": "contacts,ground_ahead",
+        },
+    )
+    w = world_mod.load(cfg.world)
+    starts = jax.tree.map(np.asarray, rollout.sample_starts(w, cfg, jax.random.key(5), 3))
+    genomes = _walker(cfg, 2)
+    together = native_rollout.NativeRollout(w, cfg, 2, 3, nthread=1).run(genomes, starts)
+    for k in range(3):
+        one = _alone(cfg, starts.terrain.ratio[k], starts.terrain.face_x[k])
+        start = rollout.Start(starts.qpos[k : k + 1], jax.tree.map(lambda a: a[k : k + 1], starts.cpg))  # noqa: B023
+        alone = native_rollout.NativeRollout(world_mod.load(one.world), one, 2, 1, nthread=1).run(
+            genomes, start
+        )
+        for f, a, b in zip(rollout.Summary._fields, together, alone, strict=True):
+            np.testing.assert_array_equal(np.asarray(a)[:, k], np.asarray(b)[:, 0], err_msg=f)
+    assert np.ptp(together.final_distance) > 0.01  # the episodes went different ways
+
+
+def test_a_batch_gets_the_worlds_terrain_back():
+    cfg = _cfg({"rollout.random_terrain": True, "rollout.episode_seconds": 2.0})
+    w = world_mod.load(cfg.world)
+    drawn = jax.tree.map(np.asarray, rollout.sample_starts(w, cfg, jax.random.key(5), 2))
+    plain = rollout.Start(drawn.qpos, drawn.cpg)
+    genomes = _walker(cfg, 2)
+    engine = native_rollout.NativeRollout(w, cfg, 2, 2, nthread=1)
+    engine.run(genomes, drawn)
+    again = engine.run(genomes, plain)
+    fresh = native_rollout.NativeRollout(w, cfg, 2, 2, nthread=1).run(genomes, plain)
+    for a, b in zip(again, fresh, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_analyser):
+    """MJX computes a drawn terrain's fields in float32, within an ulp of its compiled
+    world's, and an episode on the drawn terrain is the episode on that world, to float32's
+    rounding; the terrain study's judge, end to end."""
+    from quadstep._mjx import mjx
+    from quadstep.runs.run import load
+    from quadstep.studies import terrain as study
+
+    run = load(tiny_run[0])
+    for kind, updates in KINDS:
+        w = world_mod.load(_cfg(updates).world)
+        mx = mjx.put_model(w.model)
+        for r, x in ((0.1, w.cfg.step_x), (0.45, w.cfg.step_x + 0.1)):
+            params = terrain.TerrainParams(np.float32(r), np.float32(x))
+            mine = terrain.apply(mx, w, params)
+            theirs = mjx.put_model(world_mod.load(terrain.alone(w.cfg, params)).model)
+            for f in terrain.FIELDS:
+                np.testing.assert_allclose(
+                    getattr(mine, f), getattr(theirs, f), rtol=2e-7, atol=1e-8, err_msg=f"{kind} {f}"
+                )
+    n = run.cfg.success.heldout_starts
+    judge = study.Judge(run.cfg, len(study.HEIGHTS) * n)
+    starts = study.drawn_starts(run, np.array(study.HEIGHTS))
+    assert np.asarray(starts.terrain.ratio)[::n].tolist() == pytest.approx(list(study.HEIGHTS))
+    got = judge.run(run.best_genome, starts)
+    # the paper's step drawn (0.25 leg B at 0.6 m) against the tiny world, which is that step
+    i = study.HEIGHTS.index(0.25)
+    drawn = jax.tree.map(lambda a: a[i * n : (i + 1) * n], got["mjx"][0])
+    own = tiny_analyser.evaluate(
+        run.best_genome, study.drawn_starts(run, np.array([0.25]))._replace(terrain=None)
+    )
+    np.testing.assert_allclose(drawn.final_distance, own.summary.final_distance, atol=1e-4)
+    np.testing.assert_allclose(drawn.fitness, own.summary.fitness, rtol=1e-4)
+    # and the engines as close as they are without drawn terrains (MJX float32, native float64)
+    np.testing.assert_allclose(got["mjx"][0].final_distance, got["native"].final_distance, atol=0.06)
+    rows = study.judge_run(judge, run)["heights"]
+    assert [r["height"] for r in rows] == list(study.HEIGHTS)
+    assert all(0 <= r["mjx"] <= 1 and 0 <= r["native"] <= 1 for r in rows)
+
+
+def test_optional_inputs_grow_the_network_and_read_the_ground():
+    cfg = _cfg({"ann.inputs": "ground_ahead, pitch,contacts"})
+    assert cfg.ann.extra_inputs == ("pitch", "contacts", "ground_ahead")
+    assert cfg.ann.n_in == 13 and cfg.ann.n_genes == 13 * 16 + 16 + 16 * 16 + 16
+    assert _cfg().ann.n_genes == 400 and controller.sense(None, _cfg().ann, None, None) is None
+    w = world_mod.load(cfg.world)
+    d = mujoco.MjData(w.model)
+    for _ in range(100):  # settle standing at the start
+        mujoco.mj_step(w.model, d)
+    mujoco.mj_forward(w.model, d)
+    obs = controller.observe(w, d.sensordata.astype(np.float32))
+    feet = d.site_xpos[w.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)].astype(np.float32)
+    pitch, *contacts, ahead = controller.sense(w, cfg.ann, obs, feet, xp=np)
+    assert abs(pitch) < 0.1 and contacts == [1.0] * 4 and ahead == 0.0
+    # 0.3 m before the step's face, facing it: the ground ahead is the step, 1/4 of leg B up
+    near = obs._replace(pos=np.array([0.45, 0.0, 0.2], np.float32))
+    assert controller.sense(w, cfg.ann, near, feet + 2.0, xp=np)[-1] == pytest.approx(0.25)
+    assert (controller.sense(w, cfg.ann, near, feet + 2.0, xp=np)[1:5] == 0).all()  # feet in the air
+
+
+def test_a_checkpoint_from_before_the_terrain_fields_is_of_todays_config():
+    from quadstep.runs import checkpoint
+
+    now = config.to_dict(_cfg())
+    before = {sec: dict(fields) for sec, fields in now.items()}
+    for sec, names in {
+        "world": ("terrain", "stairs", "stair_run", "slope_deg", "slope_length"),
+        "rollout": ("random_terrain", "height_min", "height_max", "step_x_noise"),
+        "ann": ("inputs", "pitch_scale_deg", "ahead"),
+    }.items():
+        for n in names:
+            del before[sec][n]
+    assert config.diff(checkpoint._as_today(before), now) == []
+    assert config.diff(before, now)  # as saved, the dicts differ
