@@ -58,18 +58,16 @@ def fitness_curve(metrics: Sequence[dict], path: str | Path, aggregate: str) -> 
 
 
 def draw_world(ax: Axes, world: World) -> None:
-    """Step (platform, hatched) and goal (grey disc) on a top-view axis."""
-    cfg = world.cfg
-    ax.add_patch(
-        plt.Rectangle(
-            (cfg.step_x, -cfg.step_width / 2),
-            cfg.step_depth,
-            cfg.step_width,
-            facecolor="0.9",
-            edgecolor="none",
-            zorder=0,
+    """The terrain's boxes (the step, stairs or a ramp; darker is higher) and the goal (grey
+    disc) on a top-view axis."""
+    cfg, m = world.cfg, world.model
+    for g in world.terrain_geoms:
+        (x, y, _), (sx, sy, _) = m.geom_pos[g], m.geom_size[g]
+        top = m.geom_pos[g, 2] + m.geom_size[g, 2]
+        shade = 0.96 - 0.06 * min(max(top / max(world.step_height, 1e-9), 0.0), 1.0)  # the top: 0.9
+        ax.add_patch(
+            plt.Rectangle((x - sx, y - sy), 2 * sx, 2 * sy, facecolor=str(shade), edgecolor="none", zorder=0)
         )
-    )
     ax.axvline(cfg.step_x, color="0.3", ls="--", lw=1, label=f"step ({world.step_height * 100:.1f} cm)")
     ax.add_patch(plt.Circle((cfg.goal_x, cfg.goal_y), cfg.goal_radius, color="0.5", alpha=0.6, label="goal"))
     ax.plot(*world.start_pos[:2], "k^", ms=7, label="start")
