@@ -260,3 +260,34 @@ def test_a_checkpoint_from_before_the_terrain_fields_is_of_todays_config():
             del before[sec][n]
     assert config.diff(checkpoint._as_today(before), now) == []
     assert config.diff(before, now)  # as saved, the dicts differ
+
+
+def test_the_study_finds_where_failures_fail_and_the_highest_climb():
+    from quadstep.studies import terrain as study
+
+    w = world_mod.load(_cfg().world)
+    b, t = 3, 5  # episodes, steps
+    foot = np.zeros((b, t, 4, 3), np.float32)
+    foot[..., 0] = 0.5  # every foot before the face (0.6 m)
+    foot[0, 2, 0, 2] = 0.08  # episode 0: FL rises to 8 cm
+    foot[1, 3, 1, 2] = 0.04  # episode 1: FR to 4 cm
+    foot[2, 1, 0, 2] = 0.09  # episode 2 succeeds: not counted
+    ctrl = np.zeros((b, t, 12), np.float32)
+    ctrl[0, :2, 4] = 0.3  # a servo 0.3 rad off its target: kp 20 x 0.3 = 6 N m > 5, at its limit
+    traj = rollout.Trajectory(**{f: np.zeros((b, t)) for f in rollout.Trajectory._fields})._replace(
+        foot_pos=foot, active=np.ones((b, t), bool), ctrl=ctrl, qpos_joints=np.zeros((b, t, 12), np.float32)
+    )
+    summary = rollout.Summary(*[np.zeros(b, bool)] * len(rollout.Summary._fields))._replace(
+        fallen=np.array([True, False, False])
+    )
+    got = study.limits(w, summary, traj, np.array([False, False, True]))
+    assert got["front_foot_max_m"] == pytest.approx(0.06)  # the median of 8 and 4 cm
+    assert got["servo_saturated"] == pytest.approx(2 / 10) and got["fallen"] == pytest.approx(0.5)
+    assert study.limits(w, summary, traj, np.ones(b, bool))["front_foot_max_m"] is None
+    rows = lambda ok: [{"height": h, "mjx": m, "native": m} for h, m in zip(study.HEIGHTS, ok, strict=False)]  # noqa: E731
+    judged = {
+        "h0.25/seed0": {"heights": rows([1, 1, 1, 0.9, 0.8, 0.5])},
+        "h0.50/seed0": {"heights": rows([1, 1, 1, 1, 1, 1, 1, 0.85, 0.7])},
+        "stairs3/seed0": {"heights": rows([1] * 11)},  # its heights are stairs' rises
+    }
+    assert study.highest_climb(judged) == ("h0.50/seed0", 0.45)
