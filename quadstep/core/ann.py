@@ -67,9 +67,14 @@ class ANNConfig:
     ahead: float = 0.3
 
     @property
+    def input_names(self) -> list[str]:
+        """The names ``inputs`` lists, as written (stripped; empty ones dropped)."""
+        return [n.strip() for n in self.inputs.split(",") if n.strip()]
+
+    @property
     def extra_inputs(self) -> tuple[str, ...]:
         """The optional inputs, in ``OPTIONAL_INPUTS``'s order."""
-        names = {n.strip() for n in self.inputs.split(",") if n.strip()}
+        names = set(self.input_names)
         return tuple(n for n in OPTIONAL_INPUTS if n in names)
 
     @property
@@ -94,9 +99,7 @@ class ANNConfig:
             raise ValueError(f"ann.temperature={self.temperature} must be > 0")
         if self.init_std < 0:
             raise ValueError(f"ann.init_std={self.init_std} must be >= 0")
-        unknown = [
-            n.strip() for n in self.inputs.split(",") if n.strip() and n.strip() not in OPTIONAL_INPUTS
-        ]
+        unknown = [n for n in self.input_names if n not in OPTIONAL_INPUTS]
         if unknown:
             raise ValueError(
                 f"ann.inputs={self.inputs!r}: unknown input {unknown[0]!r}; choose from "

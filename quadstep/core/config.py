@@ -290,13 +290,13 @@ def check_values(cfg: Config) -> None:
 
 
 def _check_drawn_terrain(cfg: Config) -> None:
-    """With ``rollout.random_terrain``, every terrain the ranges can draw must make a world."""
+    """With ``rollout.random_terrain``, every terrain the ranges can draw must make a world
+    (the ranges themselves checked first, by ``rollout.check``)."""
     from quadstep.core import world as world_mod
 
     r = cfg.rollout
     if not r.random_terrain:
         return
-    r.check()  # the ranges themselves first
     for ratio in (r.height_min, r.height_max):
         for x in (cfg.world.step_x - r.step_x_noise, cfg.world.step_x + r.step_x_noise):
             try:
@@ -317,10 +317,10 @@ def validate(cfg: Config) -> None:
     check_values(cfg)
     try:
         world_mod.check(cfg.world)
-        _check_drawn_terrain(cfg)
         cfg.cpg.check(b_min=1.0)
         cfg.fitness.check()
         cfg.rollout.check()
+        _check_drawn_terrain(cfg)
         cfg.video.check()
         cfg.ann.check()
     except ValueError as e:

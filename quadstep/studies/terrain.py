@@ -183,7 +183,8 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
         sl = slice(i * n, (i + 1) * n)
         pick = lambda tree, sl=sl: type(tree)(*(np.asarray(a)[sl] for a in tree))  # noqa: E731
         rows.append({
-            "height": h, "mjx": float(ok[i].mean()), "native": float(ok_nat[i].mean()),
+            "height": h, "step_top_m": h * judge.world.leg_b_length,
+            "mjx": float(ok[i].mean()), "native": float(ok_nat[i].mean()),
             **limits(judge.world, pick(s), pick(t), ok[i]),
         })  # fmt: skip
     out = {"heights": rows}
@@ -287,11 +288,10 @@ def limits_table(judged: dict[str, Any], key: str) -> str:
         "| height (leg B) | success MJX | front foot's highest before the face (m) | step top (m) | servo at its limit | fell |",
         "|---|---|---|---|---|---|",
     ]
-    leg_b = 0.2  # the packaged quadruped's (world.leg_b_length); the table is of its runs
     for r in judged[key]["heights"]:
         foot = "–" if r["front_foot_max_m"] is None else f"{r['front_foot_max_m']:.3f}"
         lines.append(
-            f"| {r['height']:g} | {_pct(r['mjx'])} | {foot} | {r['height'] * leg_b:.3f} | "
+            f"| {r['height']:g} | {_pct(r['mjx'])} | {foot} | {r['step_top_m']:.3f} | "
             f"{_pct(r['servo_saturated'])} | {_pct(r['fallen'])} |"
         )
     return "\n".join(lines) + "\n"
