@@ -11,4 +11,19 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
 
-__all__ = ["mjx"]
+__all__ = ["make_data", "mjx", "put_model"]
+
+
+def put_model(m):
+    """``mjx.put_model`` on this process's first device: MJX's default, ``jax.devices()[0]``,
+    is process 0's device in a multi-process run, which no other process can address."""
+    import jax
+
+    return mjx.put_model(m, device=jax.local_devices()[0])
+
+
+def make_data(m):
+    """``mjx.make_data`` on this process's first device (as ``put_model``)."""
+    import jax
+
+    return mjx.make_data(m, device=jax.local_devices()[0])

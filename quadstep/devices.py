@@ -66,16 +66,18 @@ def configure_host_devices(n: int | None = None) -> None:
 
 
 def batch_shardings(n_devices: int | None = None) -> tuple[Any, Any]:
-    """(batch, replicated) NamedShardings over the first n local devices, or
-    (None, None) when there is one device (nothing to split)."""
+    """(batch, replicated) NamedShardings over the first n devices of this process (of every
+    process, in a multi-process run: ``quadstep.distributed``), or (None, None) when that is
+    one device (nothing to split)."""
     import jax
     from jax.sharding import AxisType, NamedSharding, PartitionSpec
 
-    devs = jax.local_devices()
-    n = min(n_devices or len(devs), len(devs))
-    if n <= 1:
+    per_process = [jax.local_devices(process_index=p) for p in range(jax.process_count())]
+    n = min(n_devices or len(per_process[0]), *(len(d) for d in per_process))
+    devs = [d for local in per_process for d in local[:n]]
+    if len(devs) <= 1:
         return None, None
-    mesh = jax.make_mesh((n,), ("batch",), axis_types=(AxisType.Auto,), devices=devs[:n])
+    mesh = jax.make_mesh((len(devs),), ("batch",), axis_types=(AxisType.Auto,), devices=devs)
     return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
 
 
@@ -87,6 +89,10 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
 
     path = default_cache_dir() if path is None else str(path)
     if not path:
+        return
+    if jax.process_count() > 1:
+        # a multi-process run compiles afresh: with executables loaded from the cache (even
+        # each process's own) the first collective hung (jax 0.12, gloo, native engine)
         return
     from quadstep.runs import atomic
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 import time
@@ -21,7 +22,7 @@ import types
 from pathlib import Path
 from typing import Any
 
-from quadstep import _cli, devices
+from quadstep import _cli, devices, distributed
 from quadstep.errors import Interrupted, QuadstepError, RunError
 
 FLAGS = {
@@ -32,6 +33,9 @@ FLAGS = {
     "n_devices": "--devices",
     "seed": "--seed",
     "cache_dir": "--cache-dir",
+    "num_processes": "--num-processes",
+    "process_id": "--process-id",
+    "coordinator": "--coordinator",
 }
 """train()'s arguments as this command's flags (for its error messages)."""
 
@@ -105,6 +109,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--devices", type=_cli.count, default=0, help="devices to shard over (0: all; on CPU one per core)"
     )
+    g = p.add_argument_group(
+        "several processes (jax.distributed; under srun or mpirun they are detected: give none)",
+        "every process runs this same command, each with its own --process-id; process 0 writes --out",
+    )
+    g.add_argument("--num-processes", type=_cli.count, default=None, metavar="N", help="processes in the run")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0 to N - 1")
+    g.add_argument(
+        "--coordinator", default=None, metavar="HOST:PORT", help="process 0's host and a free port"
+    )
+    g.add_argument(
+        "--peer-timeout", type=float, default=distributed.Cluster.timeout_s, metavar="S",
+        help="stop when another process sends no heartbeat for S seconds (default %(default)s)",
+    )  # fmt: skip
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
         "--no-video", action="store_true", help="skip best.mp4, the video of the best individual at the end"
@@ -164,7 +181,34 @@ def _plan(args: argparse.Namespace) -> tuple[Any, int, Path]:
 
 
 def _resume_hint(out: Path) -> str:
-    return f"python -m quadstep.train --resume {shlex.quote(str(out))}"
+    many = " (on every process, with its --num-processes, --process-id and --coordinator)"
+    return f"python -m quadstep.train --resume {shlex.quote(str(out))}" + (
+        many if distributed.process_count() > 1 else ""
+    )
+
+
+def _early_parser() -> argparse.ArgumentParser:
+    """Only the process flags, read before anything imports JAX's devices."""
+    p = argparse.ArgumentParser(add_help=False)
+    for flag in ("--num-processes", "--process-id"):
+        p.add_argument(flag, type=int, default=None)
+    p.add_argument("--coordinator", default=None)
+    p.add_argument("--peer-timeout", type=float, default=distributed.Cluster.timeout_s)
+    return p
+
+
+def _cluster(args: argparse.Namespace) -> distributed.Cluster | None:
+    """The process layout of the flags (None: none given; ``srun`` or ``mpirun`` may set it)."""
+    given = (args.num_processes, args.process_id, args.coordinator)
+    if all(v is None for v in given):
+        return None
+    if any(v is None for v in given):
+        raise RunError("--num-processes, --process-id and --coordinator go together; give all three")
+    c = distributed.Cluster(
+        args.num_processes, args.process_id, args.coordinator, timeout_s=args.peer_timeout
+    )
+    c.check()
+    return c
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,6 +223,10 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     # the time to success counts from the command's start (a call from Python: from here)
     started = _cli.process_start() if argv is None else time.time()
+    try:  # first: evosax's import starts JAX's devices, and the processes must join before it
+        joined = distributed.initialize(_cluster(_early_parser().parse_known_args(argv)[0]))
+    except QuadstepError as e:
+        return _cli.error(e, FLAGS)
     args = build_parser().parse_args(argv)
     from quadstep.core import config as config_mod
     from quadstep.runs import progress, rundir, training
@@ -193,17 +241,19 @@ def _main(argv: list[str] | None) -> int:
         return 0
     out = None
     try:
+        cluster = _cluster(args)
         cfg, seed, out = _plan(args)
         _cli.enable_cache(args)
-        tb = None if args.tensorboard is None else (args.tensorboard or out / rundir.TENSORBOARD)
-        with progress.Reporter("quiet" if args.quiet else "auto", tensorboard=tb) as report:
+        main = not joined or distributed.is_main()
+        tb = None if args.tensorboard is None or not main else (args.tensorboard or out / rundir.TENSORBOARD)
+        with progress.Reporter("quiet" if args.quiet or not main else "auto", tensorboard=tb) as report:
             report(progress.config_text(cfg))
             training.train(
                 cfg, seed, out, overwrite=args.overwrite, resume=bool(args.resume),
                 checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,
                 n_devices=args.devices or None, log=report,
                 argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
-                started=started,
+                started=started, cluster=cluster,
             )  # fmt: skip
             report(rundir.describe(out))
             report(f"watch it walk: python -m quadstep.evaluate {shlex.quote(str(out))}")
@@ -240,6 +290,16 @@ class _TrainModule(types.ModuleType):
 sys.modules[__name__].__class__ = _TrainModule
 
 
+def _exit(code: int) -> None:
+    """End the command; a multi-process run that failed skips JAX's shutdown, whose barrier
+    would wait for processes that are gone (``_cli.exit_process`` otherwise)."""
+    if code and distributed.process_count() > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    _cli.exit_process(code)
+
+
 if __name__ == "__main__":
     devices.configure_host_devices()
-    _cli.exit_process(main())
+    _exit(main())

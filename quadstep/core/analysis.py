@@ -43,13 +43,13 @@ class Analyser:
     """Jitted analysis rollouts of one genome from up to ``n`` starts."""
 
     def __init__(self, world: World, cfg: Config, n: int | None = None):
-        from quadstep._mjx import mjx
+        from quadstep import _mjx
 
         self.world, self.cfg = world, cfg
         self.n = n or max(
             cfg.success.heldout_starts, cfg.rollout.n_starts, cfg.ga.champion_starts, cfg.ga.confirm_starts
         )
-        self.mx = mjx.put_model(world.model)
+        self.mx = _mjx.put_model(world.model)
         one = rollout.make_rollout(world, cfg, record=True)
         self._run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
 

@@ -368,17 +368,29 @@ def run_starts(
 
 def shardings(engine: str, n_devices: int | None = None) -> tuple[Any, Any]:
     """``devices.batch_shardings`` for an engine's generation: the native engine runs on
-    one JAX device (its batch uses every core), MJX over ``n_devices`` (None: all)."""
+    one JAX device per process (its batch uses every core), MJX over ``n_devices`` per
+    process (None: all)."""
     from quadstep import devices
 
     return devices.batch_shardings(1 if rollout.resolve_engine(engine) == "native" else n_devices)
 
 
+def _native_threads() -> int:
+    """The native batch's threads: every core (0), or a share of them for each of a run's
+    processes on this host."""
+    from quadstep import devices, distributed
+
+    if distributed.process_count() == 1:
+        return 0
+    return max(1, devices.cpu_count() // distributed.local_processes())
+
+
 class Evolver:
     """Builds the jitted pieces of a run for one world and config.
 
-    engine: "mjx" or "native" (``rollout.resolve_engine``); "native" takes no sharding
-    (``shardings``), and ``native`` is then its ``NativeRollout`` (None with MJX).
+    engine: "mjx" or "native" (``rollout.resolve_engine``); ``native`` is then its
+    ``NativeRollout`` (None with MJX). sharding: MJX splits the population x starts
+    episodes over it, native the population (one device per process, ``shardings``).
     ``init()`` makes generation 0's state; ``block(mx, state, n_total)`` runs
     ``ga.generations_per_call`` generations (those at or past n_total are
     skipped, so the last block needs no second compilation) and returns the
@@ -390,7 +402,7 @@ class Evolver:
         engine: str = "mjx",
     ):  # fmt: skip
         self.world, self.cfg = world, cfg
-        self.replicated = replicated
+        self.sharding, self.replicated = sharding, replicated
         self.keys = run_keys(seed)
         self.strategy, self.params = make_strategy(cfg.ga, cfg.ann.n_genes)
         self.population_based = isinstance(self.strategy, PopulationBasedAlgorithm)
@@ -399,22 +411,34 @@ class Evolver:
         if self.engine == "native":  # the episodes on mujoco.batch, every core; the GA stays jitted
             from quadstep.core import native_rollout
 
-            self.native = native_rollout.NativeRollout(world, cfg, cfg.ga.population, cfg.rollout.n_starts)
-            self.evaluate = native_rollout.make_evaluate(self.native)
+            # several processes: each runs its share of the population (``native_rollout.shard``)
+            n = 1 if sharding is None else sharding.mesh.size
+            self.native = native_rollout.NativeRollout(
+                world, cfg, cfg.ga.population // n, cfg.rollout.n_starts, nthread=_native_threads()
+            )
+            self.evaluate = native_rollout.shard(native_rollout.make_evaluate(self.native), sharding)
         else:
             self.evaluate = rollout.make_evaluate(world, cfg, sharding)
         self.block = jax.jit(self._block)
         self._init_jit = jax.jit(self._init)  # one call, not dozens of op-by-op compiles
+
+    def mesh_devices(self) -> list[Any]:
+        """The devices the generation is split over, in mesh order ([] for one device)."""
+        return [] if self.sharding is None else list(self.sharding.mesh.devices.flat)
 
     def model(self) -> Any:
         """The mjx.Model ``block`` takes, placed like the state (None for the native engine,
         whose batch holds its own model: no MJX import for it)."""
         if self.engine == "native":
             return None
-        from quadstep._mjx import mjx
+        from quadstep import _mjx
 
-        mx = mjx.put_model(self.world.model)
-        return mx if self.replicated is None else jax.device_put(mx, self.replicated)
+        mx = _mjx.put_model(self.world.model)
+        if self.replicated is None:
+            return mx
+        if jax.process_count() > 1:  # placed from the host: CPU backends cannot send across processes
+            mx = jax.device_get(mx)
+        return jax.device_put(mx, self.replicated)
 
     def init(self) -> EvolveState:
         """Generation 0's state: the prior sample (its first genome the prior mean), the
@@ -451,6 +475,9 @@ class Evolver:
             # generation 0 scores the prior sample that init() stored
             asked = jnp.where(es.generation == 0, es.strategy.population, asked)
         summary = self.evaluate(mx, asked, self.starts(es.generation))
+        if self.replicated is not None:
+            # gathered before any reduction: a mean over shards would sum in another order
+            summary = jax.lax.with_sharding_constraint(summary, self.replicated)
         fit = rollout.aggregate(self.cfg, summary.fitness)
         # NaN never reaches the strategy or the best genome: a non-finite fitness, or a
         # genome the strategy made non-finite, scores 0 (the worst E); identity otherwise
@@ -498,5 +525,6 @@ class Evolver:
         es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
         if self.replicated is not None:
             # the state leaves as it came (replicated), so the next call needs no other compile
-            es = jax.lax.with_sharding_constraint(es, self.replicated)
+            # and the metrics too: every process reads them (``quadstep.distributed``)
+            es, m = jax.lax.with_sharding_constraint((es, m), self.replicated)
         return es, m

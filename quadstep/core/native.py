@@ -34,6 +34,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
+from quadstep import _mjx
 from quadstep._mjx import mjx
 from quadstep.core import ann, controller, native_rollout, rollout, terrain
 
@@ -75,7 +76,7 @@ class Native:
         self._geom_xpos = b.bind("geom_xpos")
         self._geom_xmat = b.bind("geom_xmat")
 
-        mx = mjx.put_model(world.model)
+        mx = _mjx.put_model(world.model)
         self.rules = rollout.EpisodeRules(world, cfg)
         # only the geoms that can collide travel to JAX each step
         m = world.model
@@ -87,7 +88,7 @@ class Native:
 
     def _make_one(self, mx):
         world, cfg, rules, record = self.world, self.cfg, self.rules, self.record
-        template = mjx.make_data(mx)
+        template = _mjx.make_data(mx)
         cgeoms = jnp.asarray(self._cgeoms)
 
         def one(params, cpg_state, ep, blew_up, sensordata, foot_xyz, gxpos, gxmat, drawn, i):

@@ -239,3 +239,18 @@ def make_evaluate(engine: NativeRollout) -> Any:
         return jax.pure_callback(host, shapes, genomes, starts.qpos, starts.cpg.x, starts.cpg.v, *drawn)
 
     return evaluate
+
+
+def shard(evaluate: Any, sharding: Any) -> Any:
+    """``evaluate`` over a population split along ``sharding``'s mesh (one device per process:
+    each process's host runs the episodes of its share), or ``evaluate`` itself for None."""
+    if sharding is None:
+        return evaluate
+    import jax
+    from jax.sharding import PartitionSpec as P
+
+    spec = sharding.spec
+    # check_vma=False: the callback's outputs carry no varying-manual-axes type
+    return jax.shard_map(
+        evaluate, mesh=sharding.mesh, in_specs=(P(), spec, P()), out_specs=spec, check_vma=False
+    )

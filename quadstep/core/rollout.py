@@ -494,11 +494,12 @@ def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..
     that it is not baked into the compiled code.  The function is pure and not
     jitted: vmap and jit it where it is used.
     """
-    from quadstep._mjx import mjx  # here: the native engine never needs MJX (an import of ~1 s)
+    from quadstep import _mjx  # here: the native engine never needs MJX (an import of ~1 s)
+    from quadstep._mjx import mjx
 
     steps = n_steps(cfg)
-    mx0 = mjx.put_model(world.model)
-    template = mjx.make_data(mx0)
+    mx0 = _mjx.put_model(world.model)
+    template = _mjx.make_data(mx0)
     rules = EpisodeRules(world, cfg)
 
     def rollout(mx, genome: jax.Array, start: Start):

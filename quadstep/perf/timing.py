@@ -248,14 +248,15 @@ def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: i
     import jax
     import mujoco.batch
 
+    from quadstep import _mjx
     from quadstep._mjx import mjx
     from quadstep.core import rollout
 
     _, starts = _population(world, cfg)
     n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
     batch, rep = devices.batch_shardings(n_devices)
-    mx = mjx.put_model(world.model)
-    template = mjx.make_data(mx)
+    mx = _mjx.put_model(world.model)
+    template = _mjx.make_data(mx)
 
     def one(mx, qpos):
         def body(d, _):

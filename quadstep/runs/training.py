@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from quadstep import __version__
+from quadstep import __version__, distributed
 from quadstep import constants as C
-from quadstep.errors import Interrupted, RunError
+from quadstep.errors import Interrupted, QuadstepError, RunError
 from quadstep.runs import checkpoint, progress, rundir, until_success
 
 if TYPE_CHECKING:
@@ -53,7 +53,8 @@ def train(
     log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
     argv: list[str] | None = None,
     started: float | None = None,
-) -> Run:
+    cluster: distributed.Cluster | None = None,
+) -> Run | None:
     """Evolve a gait with ``cfg`` and ``seed``, write the run directory ``out``, return the run.
 
     Args:
@@ -74,9 +75,13 @@ def train(
       argv: the command line recorded in run.json (default ``sys.argv``).
       started: ``time.time()`` when the command began (default: this call): the
         metrics' elapsed_s, and so the time to success, count from it.
+      cluster: run over several processes (``distributed.Cluster``; None: the layout
+        ``srun`` or ``mpirun`` set, else one process). Every process calls ``train`` with the
+        same arguments; process 0 writes ``out`` and logs, and n_devices counts per process.
 
     Returns:
-      The finished ``Run`` (``quadstep.load(out)``).
+      The finished ``Run`` (``quadstep.load(out)``); on a process other than 0, once process 0
+      has finished, the same where it can read ``out``, else None.
 
     Raises:
       ConfigError, WorldError, RunError, CheckpointError (all ``QuadstepError``) for bad
@@ -85,21 +90,52 @@ def train(
     from quadstep.runs.run import load
 
     started = time.time() if started is None else started
+    distributed.initialize(cluster)
+    main = distributed.is_main()
+    if not main:  # process 0 logs for the run
+        log = "quiet"
     own_reporter = isinstance(log, str)
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
     out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
         setup = _setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints, started)
+        try:
+            distributed.agree(_agreement(setup, resume, overwrite))
+        except RunError:
+            distributed.finished()  # every process refuses alike: none is lost to the others
+            raise
         with contextlib.ExitStack() as held:
-            if out.is_dir():  # held for the run's life; a new directory is locked once made
+            if main and out.is_dir():  # held for the run's life; a new directory is locked once made
                 held.enter_context(rundir.lock(out))
             start = _plan(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
             if not start.finished:
                 _run(setup, start, held, resume, plots, video, reporter)
+        distributed.share("finished", True)  # the others wait here for process 0's last write
+    except Interrupted:
+        distributed.finished()  # every process stops at this signal, each with its own message
+        raise
+    except BaseException as e:
+        distributed.failed(e)
+        raise
     finally:
         if own_reporter:
             reporter.close()
-    return load(out)
+    distributed.finished()
+    return load(out) if main or (out / rundir.RUN).is_file() else None
+
+
+def _agreement(s: _Setup, resume: bool, overwrite: bool) -> dict[str, Any]:
+    """What every process of a run must be given alike (``distributed.agree``)."""
+    flat = {f"{sec}.{k}": v for sec, fields in s.cfg_dict.items() for k, v in fields.items()}
+    return {
+        **flat,
+        "seed": s.seed,
+        "versions": s.versions,
+        "engine": s.evolver.engine,
+        "devices": s.n_dev,
+        "resume": resume,
+        "overwrite": overwrite,
+    }
 
 
 def _run(s: _Setup, start: _Start, held: contextlib.ExitStack, resume: bool, plots: bool, video: bool,
@@ -112,14 +148,17 @@ def _run(s: _Setup, start: _Start, held: contextlib.ExitStack, resume: bool, plo
     at = int(state.generation)
     to_go = at < s.cfg.ga.generations and not start.stopped
     block = _compile(s, mx, state, total, start, log) if to_go else None
-    _begin(s, start, held)
+    main = distributed.is_main()
+    if main:
+        _begin(s, start, held)
     if block is None:
         done = "it had stopped at success" if start.stopped else "every generation is done"
         log(f"resumed at generation {at}: {done}; finishing the run")
         history, run_s = start.history, 0.0
     else:
         state, history, run_s = _evolve(s, start, mx, state, block, log)
-    _finish(s, start.meta, state, start.metrics, history, run_s, resume, plots, video, log)
+    if main:
+        _finish(s, start.meta, state, start.metrics, history, run_s, resume, plots, video, log)
 
 
 @dataclass
@@ -158,6 +197,10 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started
     batch, replicated = evolve.shardings(engine, n_devices)
     n_dev = 1 if batch is None else batch.mesh.size
     episodes = cfg.ga.population * cfg.rollout.n_starts
+    if engine == "native" and cfg.ga.population % n_dev:  # one device per process: its share of genomes
+        raise RunError(
+            f"ga.population={cfg.ga.population} does not split over {n_dev} processes; make it a multiple of {n_dev}"
+        )
     if episodes % n_dev:
         raise RunError(
             f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
@@ -203,9 +246,9 @@ def _check_memory(cfg, world, engine: str) -> None:
         full = mujoco.mjtState.mjSTATE_FULLPHYSICS
         per_episode = 8 * (mujoco.mj_stateSize(m, full) + m.nsensordata + 3 * m.nsite + m.nu)
     else:
-        from quadstep._mjx import mjx
+        from quadstep import _mjx
 
-        data = mjx.make_data(world.model)
+        data = _mjx.make_data(world.model)
         per_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
     episodes = cfg.ga.population * cfg.rollout.n_starts
     need = EPISODE_COPIES * per_episode * episodes + GENOME_COPIES * 4 * cfg.ga.population * cfg.ann.n_genes
@@ -231,25 +274,65 @@ def _now() -> str:
 
 def _plan(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter) -> _Start:
     """What the run starts from, read and checked without writing anything: a fresh run
-    directory, or the run to resume in it."""
+    directory, or the run to resume in it (a multi-process run: ``_shared_start``)."""
+    fresh = s.evolver.init()
+    if distributed.process_count() > 1:
+        return _shared_start(s, fresh, resume, overwrite, argv, log)
+    return _plan_here(s, fresh, resume, overwrite, argv, log)
+
+
+def _plan_here(s: _Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> _Start:
     import jax
 
     from quadstep.core import rollout
 
-    fresh = s.evolver.init()
     if resume:
         return _resume(s, fresh, argv, log)
     rundir.check_target(s.out, overwrite)
+    devs = s.evolver.mesh_devices() or jax.local_devices()[:1]
     meta = {
         "seed": s.seed,
         "argv": argv,
         "versions": s.versions,
-        "devices": [str(d) for d in jax.local_devices()[: s.n_dev]],
+        "devices": [str(d) for d in devs],
         "engine": s.evolver.engine,
         "started": _now(),
         "episode_steps": rollout.n_steps(s.cfg),
     }
     return _Start(meta, fresh=fresh, overwrite=overwrite)
+
+
+def _shared_start(s: _Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> _Start:
+    """A multi-process run's start: process 0 plans it (reading ``out`` as one process would)
+    and the others take its verdict and its state; they never read or write ``out``."""
+    from jax.experimental import multihost_utils
+
+    from quadstep.core import evolve
+
+    layout = distributed.layout()
+    start, error = None, None
+    if distributed.is_main():
+        try:
+            start = _plan_here(s, fresh, resume, overwrite, argv, log)
+            start.meta["processes"] = layout
+        except QuadstepError as e:
+            error = e
+    why = distributed.share("start-error", None if error is None else str(error))
+    if why is not None:
+        distributed.finished()  # every process refuses alike: none is lost to the others
+    if error is not None:
+        raise error
+    if why is not None:  # process 0's reason
+        raise RunError(f"process 0 refused the run: {why}")
+    flags = {"finished": start.finished, "stopped": start.stopped} if start is not None else {}
+    flags = distributed.share("start", flags)
+    if start is None:
+        start = _Start({}, fresh=fresh, resumed=resume, **flags)
+    if not start.finished:  # process 0's state to begin from (a checkpoint's, or generation 0's)
+        mine = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
+        start.fresh = multihost_utils.broadcast_one_to_all(mine, is_source=distributed.is_main())
+        start.ckpt = start.ckpt if distributed.is_main() else None
+    return start
 
 
 def _begin(s: _Setup, start: _Start, held: contextlib.ExitStack) -> None:
@@ -379,6 +462,8 @@ def _initial(s: _Setup, start: _Start) -> tuple[Any, Any]:
     from quadstep.core import evolve
 
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
+    if distributed.process_count() > 1:  # process 0's state, as every process received it
+        return s.evolver.model(), put(jax.device_get(start.fresh))
     state = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
     return s.evolver.model(), put(state)
 
@@ -389,11 +474,13 @@ def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) 
     import numpy as np
 
     cfg, out = s.cfg, s.out
+    main = distributed.is_main()  # the others compute alike and write nothing (process 0 decides)
     total = np.int32(cfg.ga.generations)
-    loop = _Loop(s, start.metrics, list(start.history), last_ckpt=int(state.generation))
-    check = until_success.SuccessCheck(s.world, cfg, s.seed) if cfg.ga.until_success else None
-    with deferred_signals() as caught, open(out / rundir.METRICS, "a", newline="") as fh:
-        writer = rundir.metrics_appender(fh)
+    loop = _Loop(s, start.metrics, list(start.history), last_ckpt=int(state.generation), writes=main)
+    check = until_success.SuccessCheck(s.world, cfg, s.seed) if cfg.ga.until_success and main else None
+    metrics_file = open(out / rundir.METRICS, "a", newline="") if main else contextlib.nullcontext()
+    with deferred_signals() as caught, metrics_file as fh:
+        writer = rundir.metrics_appender(fh) if main else None
         t_run = time.perf_counter()
         while int(state.generation) < cfg.ga.generations:
             t = time.perf_counter()
@@ -401,14 +488,17 @@ def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) 
             m = jax.device_get(m)
             t_check = time.perf_counter()
             rate = check(state) if check else None
+            rate = distributed.share("check", rate)
             loop.check_s += time.perf_counter() - t_check
             loop.record(m, t_check - t, writer, rate)
-            fh.flush()
-            succeeded = check is not None and until_success.reached(cfg, rate)
-            loop.save(state, force=bool(caught) or succeeded)
+            if main:
+                fh.flush()
+            succeeded = cfg.ga.until_success and until_success.reached(cfg, rate)
+            signum = max(distributed.gather("signal", caught[0] if caught else 0))
+            loop.save(state, force=bool(signum) or succeeded)
             loop.report(log)
-            if caught:
-                raise Interrupted(out, int(state.generation), cfg.ga.generations, caught[0])
+            if signum:
+                raise Interrupted(out, int(state.generation), cfg.ga.generations, signum)
             if succeeded:
                 sets = f"{cfg.ga.champion_starts} validation" + (
                     f" and {cfg.ga.confirm_starts} confirmation" if cfg.ga.confirm_starts else ""
@@ -450,10 +540,12 @@ class _Loop:
     """The host side of the generation loop: metrics rows, the best-so-far history,
     checkpoints and progress, after each compiled block."""
 
-    def __init__(self, s: _Setup, metrics: list[dict], history: rundir.History, last_ckpt: int):
+    def __init__(self, s: _Setup, metrics: list[dict], history: rundir.History, last_ckpt: int,
+                 writes: bool = True):  # fmt: skip
         from quadstep.core import rollout
 
         self.s, self.metrics, self.history, self.last_ckpt = s, metrics, history, last_ckpt
+        self.writes = writes  # False on a multi-process run's processes other than 0
         # elapsed_s goes on from the last row a resumed run recorded (a killed part's rest is lost)
         before = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
         self.elapsed_before = before if isinstance(before, int | float) else 0.0
@@ -481,16 +573,21 @@ class _Loop:
                 env_steps_per_s=round(self.steps_per_gen / per_gen),
                 elapsed_s=round(elapsed - (n - 1 - j) * per_gen, 2),
             )
-            writer.writerow(row)
+            if self.writes:
+                writer.writerow(row)
             if row["best"] > (self.metrics[-1]["best_ever"] if self.metrics else -np.inf):
                 self.history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
             self.metrics.append(row)
-        rundir.write_history(self.s.out, self.history)
+        if self.writes:
+            rundir.write_history(self.s.out, self.history)
 
     def save(self, state, force: bool) -> None:
         """A checkpoint every ``every`` generations, at the end, and when ``force``d (a signal)."""
         s, gen = self.s, int(state.generation)
-        if force or gen >= s.cfg.ga.generations or gen - self.last_ckpt >= s.every:
+        due = force or gen >= s.cfg.ga.generations or gen - self.last_ckpt >= s.every
+        if due and not self.writes:
+            self.last_ckpt = gen
+        elif due:
             checkpoint.save(
                 s.out, state, self.metrics, rundir.METRIC_FIELDS, s.cfg_dict, s.seed, s.versions,
                 keep=s.keep, history=self.history,

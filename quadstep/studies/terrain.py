@@ -122,13 +122,13 @@ class Judge:
     def __init__(self, cfg: Config, n: int):
         import jax
 
-        from quadstep._mjx import mjx
+        from quadstep import _mjx
         from quadstep.core import native, rollout
         from quadstep.core import world as world_mod
 
         self.world = world_mod.load(cfg.world)
         self.cfg, self.n = cfg, n
-        self.mx = mjx.put_model(self.world.model)
+        self.mx = _mjx.put_model(self.world.model)
         self._mjx = jax.jit(
             jax.vmap(rollout.make_rollout(self.world, cfg, record=True), in_axes=(None, None, 0))
         )
