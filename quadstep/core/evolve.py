@@ -444,18 +444,25 @@ class Evolver:
         """The generation's training starts (K = ``rollout.n_starts``)."""
         return run_starts(self.world, self.cfg, self.keys, "training", generation)
 
-    def _generation(self, mx, es: EvolveState) -> tuple[EvolveState, GenMetrics]:
-        k_ask, _, k_tell = generation_keys(self.keys, es.generation)
-        asked, sstate = self.strategy.ask(k_ask, es.strategy, self.params)
+    def _generation(
+        self, mx, es: EvolveState, keys: Keys | None = None, params: Any = None, evaluate: Any = None
+    ) -> tuple[EvolveState, GenMetrics]:
+        # keys, params, evaluate: the run's own by default; ``quadstep.core.sweep`` passes each
+        # run's keys and strategy params as vmapped arrays, and an evaluate for all runs at once
+        keys = self.keys if keys is None else keys
+        params = self.params if params is None else params
+        evaluate = self.evaluate if evaluate is None else evaluate
+        k_ask, _, k_tell = generation_keys(keys, es.generation)
+        asked, sstate = self.strategy.ask(k_ask, es.strategy, params)
         if self.population_based:
             # generation 0 scores the prior sample that init() stored
             asked = jnp.where(es.generation == 0, es.strategy.population, asked)
-        summary = self.evaluate(mx, asked, self.starts(es.generation))
+        summary = evaluate(mx, asked, run_starts(self.world, self.cfg, keys, "training", es.generation))
         fit = rollout.aggregate(self.cfg, summary.fitness)
         # NaN never reaches the strategy or the best genome: a non-finite fitness, or a
         # genome the strategy made non-finite, scores 0 (the worst E); identity otherwise
         fit = jnp.where(jnp.isfinite(fit) & jnp.isfinite(asked).all(axis=1), fit, 0.0)
-        sstate, _ = self.strategy.tell(k_tell, asked, -fit, sstate, self.params)
+        sstate, _ = self.strategy.tell(k_tell, asked, -fit, sstate, params)
         i = jnp.argmax(fit)
         better = fit[i] > es.best_fitness
         es = EvolveState(

@@ -96,7 +96,9 @@ class NativeRollout:
 
         Args:
           genomes: (P, n_genes) float32.
-          starts: a ``rollout.Start`` of K starts (qpos (K, nq), cpg x and v (K, 8, 2)).
+          starts: a ``rollout.Start`` of K starts (qpos (K, nq), cpg x and v (K, 8, 2)), the
+            same for every genome; or each genome's own, with a leading P axis (qpos
+            (P, K, nq), cpg (P, K, 8, 2), terrain (P, K)): a sweep's runs (``quadstep.core.sweep``).
 
         Returns:
           ``rollout.Summary`` of numpy arrays (P, K).
@@ -106,18 +108,22 @@ class NativeRollout:
         if genomes.shape != (p, cfg.ann.n_genes):
             raise ValueError(f"genomes have shape {genomes.shape}; this batch runs ({p}, {cfg.ann.n_genes})")
         qpos0 = np.asarray(starts.qpos, np.float64)
-        if qpos0.shape != (k, world.model.nq):
+        own = qpos0.ndim == 3  # each genome its own starts
+        if qpos0.shape != ((p,) if own else ()) + (k, world.model.nq):
             raise ValueError(f"starts.qpos has shape {qpos0.shape}; this batch runs ({k}, {world.model.nq})")
         b, state = self.batch, self._state
         drawn = self._set_terrain(starts.terrain)
         step_x = None if drawn is None else drawn.face_x
         b.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
-        state["qpos"][:] = np.broadcast_to(qpos0, (p, k, qpos0.shape[1])).reshape(self.n, -1)
+        state["qpos"][:] = np.broadcast_to(qpos0, (p, k, qpos0.shape[-1])).reshape(self.n, -1)
         b.forward()
 
         params = ann.batched(cfg.ann, genomes)  # (P, ...): each network runs its K episodes
         cpg_state = cpg.CPGState(
-            *(np.broadcast_to(np.asarray(a, np.float32), (p, *np.shape(a))).copy() for a in starts.cpg)
+            *(
+                np.broadcast_to(np.asarray(a, np.float32), (p, *np.shape(a)[int(own) :])).copy()
+                for a in starts.cpg
+            )
         )
         ep = rules.init(np.float32, (p, k))
         no_top = np.zeros((p, k, 4), bool)

@@ -506,8 +506,9 @@ class _Loop:
 
 
 def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.History, run_s: float,
-            resume: bool, plots: bool, video: bool, log: progress.Reporter) -> None:  # fmt: skip
-    """Choose the champion, judge it on held-out starts, write best.npz, summary.json, run.json."""
+            resume: bool, plots: bool, video: bool, log: progress.Reporter, an=None) -> None:  # fmt: skip
+    """Choose the champion, judge it on held-out starts, write best.npz, summary.json, run.json.
+    an: the ``analysis.Analyser`` to judge with (default: one built here; a sweep shares one)."""
     import numpy as np
 
     from quadstep.core import analysis
@@ -516,7 +517,7 @@ def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.H
     cfg, out = s.cfg, s.out
     meta.setdefault("compile_s", 0.0)
     meta.setdefault("check_s", 0.0)
-    an = analysis.Analyser(s.world, cfg)
+    an = analysis.Analyser(s.world, cfg) if an is None else an
     log(
         f"choosing the champion: the best-so-far genomes and the last generation's best "
         f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"

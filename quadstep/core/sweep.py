@@ -1,0 +1,169 @@
+"""Many runs of one shape as one compiled program: R ``evolve.Evolver`` generations, vmapped.
+
+A sweep's runs differ only in their seeds and in values that keep every shape
+(``VMAPPED``: the elitist GA's mutation std and crossover rate); everything else of
+their configs is the same (``quadstep.runs.sweeping`` checks it).  The generation is
+``Evolver._generation`` itself, vmapped over a leading run axis R with each run's own
+keys (``evolve.run_keys(seed)``), strategy params and state, so that run r of a sweep
+computes what ``train`` with run r's config and seed computes:
+
+  block(mx, state (R, ...), keys (R,), params (R, ...), live (R,), n_total) -> (state, metrics (T, R, ...))
+
+``live`` freezes a run (a run that stopped at success keeps its state; its episodes
+are still computed, being part of the one batch, and thrown away); a block in which
+no run is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
+its shard_map); the native engine runs all R x P x K episodes as one ``mujoco.batch``
+(``native_evaluate``), each run's genomes from that run's starts.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadstep.core import cpg, evolve, rollout, terrain
+
+if TYPE_CHECKING:
+    from quadstep.core.native_rollout import NativeRollout
+
+VMAPPED = ("ga.mutation_std", "ga.crossover_rate")
+"""Config values a sweep's runs may differ in inside the compiled program: the elitist GA
+holds them in its strategy params (evosax's other strategies bake them into the strategy)."""
+
+
+def stack(trees: list[Any]) -> Any:
+    """The pytrees (all of one structure) stacked on a new leading axis."""
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)
+
+
+def unstack(tree: Any, r: int) -> Any:
+    """Run r of a stacked pytree (numpy leaves)."""
+    return jax.tree.map(lambda x: np.asarray(x)[r], jax.device_get(tree))
+
+
+class SweepEvolver:
+    """The compiled block of R runs, built from their R ``Evolver``s (one world, one strategy).
+
+    ``init()`` stacks the runs' generation-0 states; ``block(mx, state, keys, params, live,
+    n_total)`` runs ``ga.generations_per_call`` generations of every live run (those at or
+    past n_total, or not live, keep their state).  ``keys`` and ``params`` (stacked, from
+    ``self.keys`` and ``self.params``) are arguments, not constants, so one compiled block
+    serves every sweep of these shapes.
+    """
+
+    def __init__(self, evolvers: list[evolve.Evolver]):
+        if not evolvers:
+            raise ValueError("a sweep needs at least one run")
+        self.evolvers, first = evolvers, evolvers[0]
+        self.runs, self.cfg, self.engine, self.replicated = (
+            len(evolvers),
+            first.cfg,
+            first.engine,
+            first.replicated,
+        )
+        self.keys = stack([ev.keys for ev in evolvers])
+        self.params = stack([ev.params for ev in evolvers])
+        self.shared = all(
+            all(
+                np.array_equal(x, y)
+                for x, y in zip(jax.tree.leaves(ev.params), jax.tree.leaves(first.params), strict=True)
+            )
+            for ev in evolvers
+        )
+        self.native = None
+        if self.engine == "native":
+            from quadstep.core import native_rollout
+
+            cfg = first.cfg
+            self.native = native_rollout.NativeRollout(
+                first.world, cfg, self.runs * cfg.ga.population, cfg.rollout.n_starts
+            )
+            self.evaluate = native_evaluate(self.native, self.runs)
+        else:
+            self.evaluate = first.evaluate  # vmapped over runs like the rest of the generation
+        self.block = jax.jit(self._block)
+
+    def model(self) -> Any:
+        return self.evolvers[0].model()
+
+    def init(self) -> evolve.EvolveState:
+        return stack([ev.init() for ev in self.evolvers])
+
+    def _block(self, mx, es: evolve.EvolveState, keys, params, live, n_total):
+        first = self.evolvers[0]
+
+        def one_run(mx, keys, params, es):
+            # runs that share their params get them as the constants a single run compiles in:
+            # XLA simplifies ``mutation_std * normal`` with a constant std differently (in the
+            # last bit) from one with a std that is an argument
+            return first._generation(mx, es, keys, first.params if self.shared else params, self.evaluate)
+
+        generation = jax.jit(jax.vmap(one_run, in_axes=(None, 0, 0, 0)))
+
+        def one(es, _):
+            go = live & (es.generation < n_total)  # (R,)
+
+            def step(es):
+                new, m = generation(mx, keys, params, es)
+                keep = lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+                return jax.tree.map(keep, new, es), m
+
+            def skip(es):
+                _, m = jax.eval_shape(generation, mx, keys, params, es)
+                return es, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
+
+            return jax.lax.cond(go.any(), step, skip, es)
+
+        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
+        if self.replicated is not None:
+            es = jax.lax.with_sharding_constraint(es, self.replicated)
+        return es, m
+
+
+def native_evaluate(engine: NativeRollout, runs: int) -> Any:
+    """``evaluate(mx, genomes (P, G), starts (K, ...)) -> Summary (P, K)`` for one run, to be
+    vmapped over ``runs`` runs: one ``jax.pure_callback`` (vmap_method "broadcast_all") that
+    runs every run's P x K episodes in ``engine``'s batch (R x P genomes, each from its own
+    run's starts).  Each simulation and each controller row is the one a single run's
+    batch computes (the rows are independent), so the summaries are a single run's."""
+    world, cfg = engine.world, engine.cfg
+    p, k = cfg.ga.population, cfg.rollout.n_starts
+    if engine.p != runs * p or engine.k != k:
+        raise ValueError(
+            f"the sweep's batch runs ({engine.p}, {engine.k}) episodes; {runs} runs need ({runs * p}, {k})"
+        )
+
+    def host(genomes, qpos, x, v, *drawn) -> rollout.Summary:
+        # (R, P, G) genomes; each start field (R, K, ...), given to every genome of its run
+        own = lambda a: np.broadcast_to(a[:, None], (runs, p, *a.shape[1:])).reshape(runs * p, *a.shape[1:])  # noqa: E731
+        start = rollout.Start(
+            qpos=own(np.asarray(qpos)),
+            cpg=cpg.CPGState(own(np.asarray(x)), own(np.asarray(v))),
+            terrain=terrain.TerrainParams(*(own(np.asarray(a)) for a in drawn)) if drawn else None,
+        )
+        summary = engine.run(np.asarray(genomes).reshape(runs * p, -1), start)
+        return rollout.Summary(
+            *(np.asarray(a, s.dtype).reshape(runs, *s.shape) for a, s in zip(summary, shapes, strict=True))
+        )
+
+    one = rollout.EpisodeRules(world, cfg)  # one episode's summary, in JAX: its shapes and dtypes
+    per_episode = jax.eval_shape(lambda: one.summary(one.init(np.float32)))
+    shapes = rollout.Summary(*(jax.ShapeDtypeStruct((p, k, *s.shape), s.dtype) for s in per_episode))
+
+    def evaluate(mx, genomes, starts: rollout.Start) -> rollout.Summary:
+        drawn = () if starts.terrain is None else tuple(starts.terrain)
+        return jax.pure_callback(
+            host,
+            shapes,
+            genomes,
+            starts.qpos,
+            starts.cpg.x,
+            starts.cpg.v,
+            *drawn,
+            vmap_method="broadcast_all",
+        )
+
+    return evaluate

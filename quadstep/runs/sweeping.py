@@ -1,0 +1,279 @@
+"""A sweep: R training runs of one shape evolved together as one compiled program.
+
+``sweep(cfgs, seeds, outs)`` makes the R run directories that R calls of
+``training.train(cfg_r, seed_r, out_r)`` would make, each with its own keys, strategy
+state, metrics.csv, history, checkpoints, champion and summary, but with one compiled
+block for all of them (``quadstep.core.sweep``): one call runs every run's next
+generations, and the host then does, run by run, what ``train``'s loop does after a
+block (its rows, its until_success check, its checkpoint).  It is made of ``train``'s
+own steps (``training._setup``, ``_plan``, ``_begin``, ``_Loop``, ``_finish``), so a run
+of a sweep is a run: ``quadstep.load(out)`` reads it, ``train(resume=True)`` continues it
+alone, ``sweep(resume=True)`` continues them all.
+
+What differs from R runs made one by one: the wall-clock columns (the block's seconds
+are every run's: wall_s is the sweep's seconds per generation, env_steps_per_s a run's
+steps over them) and run.json's timings and its "sweep" record.  A run that stopped at
+success is frozen (its state no longer changes) while the others go on; its episodes are
+still computed, being part of the one batch, until every run has stopped or reached
+``ga.generations``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from quadstep.errors import ConfigError, Interrupted, RunError
+from quadstep.runs import checkpoint, progress, rundir, training, until_success
+
+if TYPE_CHECKING:
+    from quadstep.core.config import Config
+    from quadstep.runs.run import Run
+
+
+class SweepInterrupted(Interrupted):
+    """SIGINT or SIGTERM stopped a sweep between blocks, after every run still evolving
+    wrote a checkpoint.  outs: the run directories; ``sweep(..., resume=True)`` goes on."""
+
+    def __init__(self, outs: list[Path], generation: int, total: int, signum: int):
+        super().__init__(outs[0], generation, total, signum)
+        self.outs = outs
+        self.args = (
+            f"interrupted at generation {generation}/{total}, checkpoints written; continue the "
+            f"{len(outs)} runs with resume=True (the same cfgs, seeds and outs)",
+        )
+
+
+def sweep(
+    cfgs: Config | Sequence[Config],
+    seeds: Sequence[int],
+    outs: str | Path | Sequence[str | Path],
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    checkpoint_every: int | None = None,
+    keep_checkpoints: int = checkpoint.KEEP,
+    plots: bool = True,
+    video: bool = True,
+    log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
+    argv: list[str] | None = None,
+    started: float | None = None,
+) -> list[Run]:
+    """Train R runs as one compiled program; return them (``quadstep.load`` of each out).
+
+    Args:
+      cfgs: one config for every run, or R configs that differ only in
+        ``quadstep.core.sweep.VMAPPED`` values (and those only with ga.strategy elitist_ga).
+      seeds: R seeds.
+      outs: R run directories, or one directory that gets ``seed<S>`` (``run<i>-seed<S>``
+        where seeds repeat) inside it.
+      resume, overwrite, checkpoint_every, keep_checkpoints, plots, video, log, argv,
+        started: as ``training.train``, for every run (resume: each from its newest
+        checkpoint; runs at different generations go on together, finished ones are left).
+
+    Raises:
+      ConfigError, RunError, CheckpointError for bad input, before any run directory is
+      written; ``SweepInterrupted`` on SIGINT or SIGTERM (checkpoints written).
+    """
+    from quadstep.runs.run import load
+
+    started = time.time() if started is None else started
+    own_reporter = isinstance(log, str)
+    reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
+    try:
+        cfgs, seeds, outs = _runs(cfgs, seeds, outs)
+        setups = [
+            training._setup(c, s, o, None, checkpoint_every, keep_checkpoints, started)
+            for c, s, o in zip(cfgs, seeds, outs, strict=True)
+        ]
+        _check_memory(setups)
+        argv = sys.argv if argv is None else argv
+        with contextlib.ExitStack() as held:
+            for s in setups:
+                if s.out.is_dir():
+                    held.enter_context(rundir.lock(s.out))
+            logs = [_run_log(reporter, s) for s in setups]
+            starts = [
+                training._plan(s, resume, overwrite, argv, lg) for s, lg in zip(setups, logs, strict=True)
+            ]
+            todo = [i for i, st in enumerate(starts) if not st.finished]
+            if todo:
+                _run(
+                    [setups[i] for i in todo], [starts[i] for i in todo], [logs[i] for i in todo],
+                    held, resume, plots, video, reporter,
+                )  # fmt: skip
+    finally:
+        if own_reporter:
+            reporter.close()
+    return [load(o) for o in outs]
+
+
+def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
+    """The R (config, seed, out) of a sweep, checked: ConfigError or RunError, nothing written."""
+    from quadstep.core import config as config_mod
+    from quadstep.core import sweep as core_sweep
+
+    seeds = list(seeds)
+    if not seeds:
+        raise RunError("seeds=[]: a sweep needs at least one run")
+    cfgs = [cfgs] * len(seeds) if isinstance(cfgs, config_mod.Config) else list(cfgs)
+    if len(cfgs) != len(seeds):
+        raise RunError(f"{len(cfgs)} configs for {len(seeds)} seeds: give one config, or one per seed")
+    if isinstance(outs, str | Path):
+        repeat = len(set(seeds)) < len(seeds)
+        outs = [Path(outs) / (f"run{i}-seed{s}" if repeat else f"seed{s}") for i, s in enumerate(seeds)]
+    outs = [Path(o) for o in outs]
+    if len(outs) != len(seeds):
+        raise RunError(f"{len(outs)} outs for {len(seeds)} runs: give one run directory per run")
+    if len({o.resolve() for o in outs}) < len(outs):
+        raise RunError(f"outs={[str(o) for o in outs]}: two runs would share a run directory")
+    first = config_mod.to_dict(cfgs[0])
+    for i, c in enumerate(cfgs[1:], 1):
+        config_mod.validate(c)
+        d = config_mod.diff(first, config_mod.to_dict(c), ignore=core_sweep.VMAPPED)
+        if d:
+            raise ConfigError(
+                f"the sweep's run {i} differs from run 0 in {'; '.join(d[:5])} (run 0 != run {i}): "
+                f"a sweep is one compiled program, so its runs may differ only in their seeds and "
+                f"{', '.join(core_sweep.VMAPPED)}; make them separate sweeps"
+            )
+        varied = config_mod.diff(first, config_mod.to_dict(c))
+        if varied and cfgs[0].ga.strategy != "elitist_ga":
+            raise ConfigError(
+                f"the sweep's run {i} differs from run 0 in {'; '.join(varied)}: with ga.strategy="
+                f"{cfgs[0].ga.strategy!r} these are baked into the strategy, so only the seeds may "
+                "differ (or use elitist_ga)"
+            )
+    return cfgs, seeds, outs
+
+
+def _check_memory(setups: list) -> None:
+    """RunError if the sweep's R x P x K episodes would not fit (``training._check_memory``)."""
+    from quadstep.core import config as config_mod
+
+    s, r = setups[0], len(setups)
+    if r == 1:
+        return
+    try:
+        training._check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),
+                               s.world, s.evolver.engine)  # fmt: skip
+    except RunError as e:
+        raise RunError(
+            f"a sweep of {r} runs is one batch of {r} x the population: {e}; sweep fewer runs"
+        ) from None
+
+
+def _run_log(reporter: progress.Reporter, s) -> progress.Reporter:
+    """A lines reporter that prefixes each line with the run's directory name."""
+    tag = s.out.name
+    mode = "quiet" if reporter.mode == "quiet" else "lines"
+    return progress.Reporter(mode, emit=lambda line: reporter(f"[{tag}] {line}"))
+
+
+def _run(setups, starts, logs, held, resume, plots, video, reporter) -> None:
+    """Compile the runs' block, write each run's first files, evolve them together, finish each."""
+    import jax
+    import numpy as np
+
+    from quadstep.core import sweep as core_sweep
+
+    cfg = setups[0].cfg
+    initial = [training._initial(s, st) for s, st in zip(setups, starts, strict=True)]
+    mx = initial[0][0]
+    ev = core_sweep.SweepEvolver([s.evolver for s in setups])
+    state = core_sweep.stack([st for _, st in initial])
+    if ev.replicated is not None:
+        state = jax.device_put(state, ev.replicated)
+    live = np.array([int(st.generation) < cfg.ga.generations and not start.stopped
+                     for (_, st), start in zip(initial, starts, strict=True)])  # fmt: skip
+    total = np.int32(cfg.ga.generations)
+    block = None
+    if live.any():
+        t0 = time.perf_counter()
+        reporter(f"compiling {cfg.ga.generations_per_call} generations of {len(setups)} runs as one call...")
+        block = ev.block.lower(mx, state, ev.keys, ev.params, live, total).compile()
+        compile_s = round(time.perf_counter() - t0, 2)
+        reporter(
+            f"sweep of {len(setups)} runs: population {cfg.ga.population} x {cfg.rollout.n_starts} starts "
+            f"each, compiled in {compile_s:.1f} s -> {', '.join(str(s.out) for s in setups)}"
+        )
+    for i, (s, start) in enumerate(zip(setups, starts, strict=True)):
+        if block is not None:
+            start.meta["compile_s"] = compile_s
+        start.meta["sweep"] = {"runs": len(setups), "index": i, "outs": [str(x.out) for x in setups]}
+        training._begin(s, start, held)
+    histories = [st.history for st in starts]
+    run_s = 0.0
+    if block is not None:
+        state, histories, run_s = _evolve(setups, starts, logs, mx, state, block, ev, live)
+    shared = None
+    for i, (s, start, lg) in enumerate(zip(setups, starts, logs, strict=True)):
+        if block is None:
+            lg("resumed: every generation is done or it had stopped at success; finishing the run")
+        shared = shared or _analyser(s)
+        an = copy.copy(shared)
+        an.cfg = s.cfg  # the same episodes (the configs differ only in ga values), the run's own config
+        training._finish(s, start.meta, core_sweep.unstack(state, i), start.metrics, histories[i], run_s,
+                         resume, plots, video, lg, an=an)  # fmt: skip
+
+
+def _analyser(s):
+    from quadstep.core import analysis
+
+    return analysis.Analyser(s.world, s.cfg)
+
+
+def _evolve(setups, starts, logs, mx, state, block, ev, live) -> tuple[Any, list, float]:
+    """The host loop: the block for all runs, then each live run's rows, check and checkpoint.
+    Returns (the stacked final state, each run's best-so-far history, seconds)."""
+    import jax
+
+    from quadstep.core import sweep as core_sweep
+
+    cfg = setups[0].cfg
+    total = cfg.ga.generations
+    at = [int(g) for g in jax.device_get(state.generation)]
+    loops = [training._Loop(s, st.metrics, list(st.history), last_ckpt=g)
+             for s, st, g in zip(setups, starts, at, strict=True)]  # fmt: skip
+    checks = [until_success.SuccessCheck(s.world, s.cfg, s.seed) if s.cfg.ga.until_success else None
+              for s in setups]  # fmt: skip
+    live = live.copy()
+    with training.deferred_signals() as caught, contextlib.ExitStack() as files:
+        fhs = [files.enter_context(open(s.out / rundir.METRICS, "a", newline="")) for s in setups]
+        writers = [rundir.metrics_appender(fh) for fh in fhs]
+        t_run = time.perf_counter()
+        while live.any():
+            t = time.perf_counter()
+            state, m = block(mx, state, ev.keys, ev.params, live, total)
+            m = jax.device_get(m)
+            wall = time.perf_counter() - t
+            for r in [int(i) for i in live.nonzero()[0]]:
+                s, loop, check = setups[r], loops[r], checks[r]
+                run_state = core_sweep.unstack(state, r)
+                t_check = time.perf_counter()
+                rate = check(run_state) if check else None
+                loop.check_s += time.perf_counter() - t_check
+                loop.record(jax.tree.map(lambda x: x[:, r], m), wall, writers[r], rate)  # noqa: B023
+                fhs[r].flush()
+                succeeded = check is not None and until_success.reached(s.cfg, rate)
+                loop.save(run_state, force=bool(caught) or succeeded)
+                loop.report(logs[r])
+                if succeeded:
+                    logs[r](f"stopping at success: a candidate succeeds from at least {rate:.0%} of the "
+                            f"validation starts after generation {int(run_state.generation) - 1}")  # fmt: skip
+                live[r] = not succeeded and int(run_state.generation) < s.cfg.ga.generations
+            if caught:  # every run that evolved in the block checkpoints (a signal may land mid-loop)
+                for r, loop in enumerate(loops):
+                    run_state = core_sweep.unstack(state, r)
+                    if loop.last_ckpt < int(run_state.generation):
+                        loop.save(run_state, force=True)
+                gen = max(int(g) for g in jax.device_get(state.generation))
+                raise SweepInterrupted([s.out for s in setups], gen, total, caught[0])
+    for st, loop in zip(starts, loops, strict=True):
+        st.meta["check_s"] = round(st.meta.get("check_s", 0.0) + loop.check_s, 2)
+    return state, [loop.history for loop in loops], time.perf_counter() - t_run

@@ -1,0 +1,158 @@
+"""A sweep (``quadstep.sweep``): R runs as one compiled program are the R runs made one by one.
+
+The runs are real (tiny_cfg's shapes, native training with its until_success check, the
+MJX final judgement), three seeds.  Validation, confirmation and held-out starts are 4
+each, so one compiled MJX judgement serves every stage.
+"""
+
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from quadstep.core import config
+from quadstep.errors import ConfigError, RunError
+from quadstep.runs import checkpoint, rundir, training
+from quadstep.sweep import SweepInterrupted, sweep
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def cfg(tiny_cfg, cache_dir):
+    from quadstep import devices
+
+    devices.enable_compilation_cache(cache_dir)  # the runs' judgements compile once
+    return config.replace(
+        tiny_cfg,
+        {
+            "rollout.engine": "native",
+            "ga.champion_starts": 4,
+            "ga.confirm_starts": 4,
+            "ga.champion_candidates": 2,
+        },
+    )
+
+
+@pytest.fixture(scope="module")
+def one_by_one(cfg, tmp_path_factory):
+    """The three runs made by ``train``, one after the other: their run directories."""
+    root = tmp_path_factory.mktemp("singles")
+    for s in SEEDS:
+        training.train(cfg, s, root / f"seed{s}", plots=False, video=False, log=None)
+    return [root / f"seed{s}" for s in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def swept(cfg, tmp_path_factory):
+    """The same three runs as one sweep: their run directories."""
+    root = tmp_path_factory.mktemp("sweep")
+    runs = sweep(cfg, SEEDS, root, plots=False, video=False, log=None)
+    assert [r.seed for r in runs] == list(SEEDS) and all(r.finished for r in runs)
+    return [root / f"seed{s}" for s in SEEDS]
+
+
+def _rows(out):
+    """metrics.csv without its wall-clock columns (NaN as None, so rows compare)."""
+    return [
+        {
+            k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in r.items()
+            if k not in rundir.WALL_FIELDS
+        }
+        for r in rundir.read_metrics(out)
+    ]
+
+
+def _npz(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _same_run(a, b):
+    """Two run directories hold the same run, bit for bit, timings aside."""
+    assert _rows(a) == _rows(b)
+    for name in (rundir.BEST, rundir.HISTORY):
+        x, y = _npz(a / name), _npz(b / name)
+        assert x.keys() == y.keys()
+        for k in x:
+            assert np.array_equal(x[k], y[k], equal_nan=True), (name, k)
+    sa, sb = (json.loads((d / rundir.SUMMARY).read_text()) for d in (a, b))
+    sa.pop("run"), sb.pop("run")
+    assert sa == sb
+    (_, pa), (_, pb) = checkpoint.listing(a)[0], checkpoint.listing(b)[0]
+    ca, cb = checkpoint.read(pa)[0], checkpoint.read(pb)[0]
+    for k in ca:
+        if k.startswith("state."):
+            assert np.array_equal(ca[k], cb[k], equal_nan=True), k
+
+
+def test_a_sweep_of_three_seeds_is_the_three_runs_made_one_by_one(one_by_one, swept):
+    """Bit for bit: the same metrics (wall-clock columns aside), best.npz, best_history.npz,
+    summary.json (timings aside) and final state.  Each run's episodes are the same rows of
+    one native batch (each simulation and controller row is independent of the others), and
+    its GA is the same generation vmapped over runs with its own keys."""
+    for a, b in zip(one_by_one, swept, strict=True):
+        _same_run(a, b)
+        meta = json.loads((b / rundir.RUN).read_text())
+        assert meta["finished"] and meta["sweep"]["runs"] == len(SEEDS)
+
+
+def test_an_interrupted_sweep_resumes_to_the_uninterrupted_one(cfg, swept, tmp_path):
+    """SIGINT after the first block: every run checkpoints; resume=True ends where the
+    uninterrupted sweep did."""
+    sent = []
+
+    def log(line):
+        if line.startswith("[seed") and " gen " in f" {line.split('] ', 1)[1]}" and not sent:
+            sent.append(line)
+            os.kill(os.getpid(), signal.SIGINT)  # noted by the loop, raised after the block
+
+    with pytest.raises(SweepInterrupted) as e:
+        sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=log)
+    assert e.value.generation == cfg.ga.generations_per_call
+    assert all(checkpoint.listing(tmp_path / f"seed{s}") for s in SEEDS)
+    sweep(cfg, SEEDS, tmp_path, resume=True, plots=False, video=False, log=None)
+    for s, b in zip(SEEDS, swept, strict=True):
+        _same_run(tmp_path / f"seed{s}", b)
+
+
+def test_runs_of_other_shapes_are_refused_and_nothing_is_written(cfg, tmp_path):
+    other = config.replace(cfg, {"ga.population": 16})
+    with pytest.raises(ConfigError, match=r"differs from run 0 in ga\.population: 8 != 16"):
+        sweep([cfg, other], [0, 1], tmp_path / "runs", log=None)
+    with pytest.raises(RunError, match="share a run directory"):
+        sweep(cfg, [0, 1], [tmp_path / "a", tmp_path / "a"], log=None)
+    with pytest.raises(RunError, match="2 configs for 3 seeds"):
+        sweep([cfg, cfg], [0, 1, 2], tmp_path / "runs", log=None)
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "a").exists()
+
+
+def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg):
+    """ga.mutation_std differs per run as a vmapped strategy param (an argument of the compiled
+    block), where a single run compiles it in as a constant; XLA simplifies the mutation
+    ``std * normal`` with a constant std otherwise than with an argument, so the mutated genes
+    differ in the last bit (measured: at most 6e-8, 1-2 ulp, after 4 generations; the
+    fitness of tiny_cfg's generations is the same).  Runs of one config (a seeds sweep) get
+    the constant, and are bit for bit (the test above)."""
+    import jax
+
+    from quadstep.core import evolve, world
+    from quadstep.core import sweep as core_sweep
+
+    w = world.load(cfg.world)
+    cfgs = [config.replace(cfg, {"ga.mutation_std": v}) for v in (0.05, 0.2)]
+    evs = [evolve.Evolver(w, c, 0, engine="native") for c in cfgs]
+    ev = core_sweep.SweepEvolver(evs)
+    assert not ev.shared and np.allclose(np.asarray(ev.params.mutation_std), [0.05, 0.2])
+    total = np.int32(cfg.ga.generations)
+    swept, _ = ev.block(None, ev.init(), ev.keys, ev.params, np.ones(2, bool), total)
+    for r, one_ev in enumerate(evs):
+        one, _ = one_ev.block(None, one_ev.init(), total)
+        a, b = core_sweep.unstack(swept, r), jax.device_get(one)
+        assert np.abs(a.strategy.population - b.strategy.population).max() <= 2e-7
+        assert np.array_equal(a.strategy.fitness, b.strategy.fitness)
+        assert int(a.generation) == int(b.generation) == cfg.ga.generations_per_call
