@@ -5,6 +5,7 @@ MJX final judgement), three seeds.  Validation, confirmation and held-out starts
 each, so one compiled MJX judgement serves every stage.
 """
 
+import copy
 import json
 import math
 import os
@@ -22,10 +23,7 @@ SEEDS = (0, 1, 2)
 
 
 @pytest.fixture(scope="module")
-def cfg(tiny_cfg, cache_dir):
-    from quadstep import devices
-
-    devices.enable_compilation_cache(cache_dir)  # the runs' judgements compile once
+def cfg(tiny_cfg):
     return config.replace(
         tiny_cfg,
         {
@@ -35,6 +33,22 @@ def cfg(tiny_cfg, cache_dir):
             "ga.champion_candidates": 2,
         },
     )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_analyser(tiny_analyser):
+    """Every judgement in this module runs on the session's compiled MJX analysis rollout
+    (tiny_analyser: the same world and episodes, 4 starts), with the run's own config."""
+    from quadstep.core import analysis
+
+    def shared(world, cfg, n=None):
+        an = copy.copy(tiny_analyser)
+        an.cfg = cfg
+        return an
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(analysis, "Analyser", shared)
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +117,8 @@ def test_a_sweep_of_three_seeds_is_the_three_runs_made_one_by_one(one_by_one, sw
 
 def test_an_interrupted_sweep_resumes_to_the_uninterrupted_one(cfg, swept, tmp_path):
     """SIGINT after the first block: every run checkpoints; resume=True ends where the
-    uninterrupted sweep did."""
+    uninterrupted sweep did, also for a run that lost its checkpoint and starts again from
+    generation 0 while the others resume at generation 2 (runs at different generations)."""
     sent = []
 
     def log(line):
@@ -115,6 +130,8 @@ def test_an_interrupted_sweep_resumes_to_the_uninterrupted_one(cfg, swept, tmp_p
         sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=log)
     assert e.value.generation == cfg.ga.generations_per_call
     assert all(checkpoint.listing(tmp_path / f"seed{s}") for s in SEEDS)
+    for _, p in checkpoint.listing(tmp_path / "seed1"):  # that run starts again, the others go on
+        p.unlink()
     sweep(cfg, SEEDS, tmp_path, resume=True, plots=False, video=False, log=None)
     for s, b in zip(SEEDS, swept, strict=True):
         _same_run(tmp_path / f"seed{s}", b)
@@ -135,9 +152,10 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     """ga.mutation_std differs per run as a vmapped strategy param (an argument of the compiled
     block), where a single run compiles it in as a constant; XLA simplifies the mutation
     ``std * normal`` with a constant std otherwise than with an argument, so the mutated genes
-    differ in the last bit (measured: at most 6e-8, 1-2 ulp, after 4 generations; the
-    fitness of tiny_cfg's generations is the same).  Runs of one config (a seeds sweep) get
-    the constant, and are bit for bit (the test above)."""
+    differ in the last bit (measured: at most 6e-8, 1-2 ulp, after a block; the fitness of
+    tiny_cfg's generations is the same).  Runs of one config (a seeds sweep) get the
+    constant, and are bit for bit (the test above).  A run that is not live (it stopped at
+    success) keeps its state bit for bit while the others evolve."""
     import jax
 
     from quadstep.core import evolve, world
@@ -149,10 +167,19 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     ev = core_sweep.SweepEvolver(evs)
     assert not ev.shared and np.allclose(np.asarray(ev.params.mutation_std), [0.05, 0.2])
     total = np.int32(cfg.ga.generations)
-    swept, _ = ev.block(None, ev.init(), ev.keys, ev.params, np.ones(2, bool), total)
-    for r, one_ev in enumerate(evs):
-        one, _ = one_ev.block(None, one_ev.init(), total)
-        a, b = core_sweep.unstack(swept, r), jax.device_get(one)
-        assert np.abs(a.strategy.population - b.strategy.population).max() <= 2e-7
-        assert np.array_equal(a.strategy.fitness, b.strategy.fitness)
-        assert int(a.generation) == int(b.generation) == cfg.ga.generations_per_call
+    start = ev.init()
+    swept, _ = ev.block(None, start, ev.keys, ev.params, np.array([True, True]), total)
+    one, _ = evs[1].block(None, evs[1].init(), total)
+    a, b = core_sweep.unstack(swept, 1), jax.device_get(one)
+    assert np.abs(a.strategy.population - b.strategy.population).max() <= 2e-7
+    assert np.array_equal(a.strategy.fitness, b.strategy.fitness)
+    assert int(a.generation) == int(b.generation) == cfg.ga.generations_per_call
+
+    frozen, _ = ev.block(None, start, ev.keys, ev.params, np.array([False, True]), total)
+    for x, y in zip(
+        jax.tree.leaves(core_sweep.unstack(frozen, 0)),
+        jax.tree.leaves(core_sweep.unstack(start, 0)),
+        strict=True,
+    ):
+        assert np.array_equal(x, y, equal_nan=True)
+    assert np.array_equal(core_sweep.unstack(frozen, 1).strategy.population, a.strategy.population)
