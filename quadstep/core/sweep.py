@@ -14,6 +14,23 @@ are still computed, being part of the one batch, and thrown away); a block in wh
 no run is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
 its shard_map); the native engine runs all R x P x K episodes as one ``mujoco.batch``
 (``native_evaluate``), each run's genomes from that run's starts.
+
+Bit for bit (``tests/test_sweep.py``):
+- native engine, runs of one config (a seeds sweep): every run is, bit for bit, the run
+  ``train`` makes (metrics, best.npz, history, summary, checkpoints).  Keys are
+  arguments (vmapped), and threefry, the sorts, the selects and each episode's physics
+  and NumPy controller row do not depend on the batch around them.
+- runs whose params differ (``VMAPPED``): the params must then be an argument, where a
+  single run compiles them in as constants, and XLA simplifies ``mutation_std * normal``
+  with a constant otherwise: mutated genes differ in the last bit (<= 6e-8 after a block).
+  Runs that share their params get them as constants, as a single run does.
+- MJX: the episodes under a second vmap axis differ from a single run's in float32's
+  last bits (measured on CPU, tiny config, 2 seeds, one block: fitness differences up
+  to 2e-6 at E ~ 9, one genome's 0.014, its episode chaotic; the genomes of that block
+  the same); flattening the runs into the episode batch (R x P x K, one axis) did not
+  remove them (a batch of another size compiles otherwise).  A long MJX run in a sweep
+  can therefore select other genomes than alone; the native engine, the default on CPU,
+  has no such difference.
 """
 
 from __future__ import annotations
@@ -83,7 +100,9 @@ class SweepEvolver:
             )
             self.evaluate = native_evaluate(self.native, self.runs)
         else:
-            self.evaluate = first.evaluate  # vmapped over runs like the rest of the generation
+            # vmapped over runs with the rest of the generation (around its shard_map): MJX's
+            # float32 episodes then differ from a single run's in the last bits (see the module)
+            self.evaluate = first.evaluate
         self.block = jax.jit(self._block)
 
     def model(self) -> Any:
