@@ -183,3 +183,16 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     ):
         assert np.array_equal(x, y, equal_nan=True)
     assert np.array_equal(core_sweep.unstack(frozen, 1).strategy.population, a.strategy.population)
+
+
+def test_the_command_line_refuses_runs_of_other_shapes_in_one_line(tmp_path, cache_dir):
+    from conftest import run_cli
+
+    out = tmp_path / "runs"
+    p = run_cli("sweep", ["--seeds", "0-1", "--out", str(out), "--vary", "ga.population=16,32"], cache_dir)
+    assert p.returncode == 2, p.stdout + p.stderr
+    line = p.stderr.strip()
+    assert line.startswith("error: ") and "ga.population: 16 != 32" in line and "\n" not in line
+    assert not out.exists()
+    p = run_cli("sweep", ["--seeds", "3-1", "--out", str(out)], cache_dir)
+    assert p.returncode == 2 and "a range goes up" in p.stderr
