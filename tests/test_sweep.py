@@ -194,5 +194,5 @@ def test_the_command_line_refuses_runs_of_other_shapes_in_one_line(tmp_path, cac
     line = p.stderr.strip()
     assert line.startswith("error: ") and "ga.population: 16 != 32" in line and "\n" not in line
     assert not out.exists()
-    p = run_cli("sweep", ["--seeds", "3-1", "--out", str(out)], cache_dir)
-    assert p.returncode == 2 and "a range goes up" in p.stderr
+    p = run_cli("sweep", ["--seeds", "x-1", "--out", str(out)], cache_dir)
+    assert p.returncode == 2 and "--seeds" in p.stderr and "e.g. 0-9" in p.stderr, p.stderr

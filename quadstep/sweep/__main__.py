@@ -25,21 +25,6 @@ FLAGS = {"outs": "--out", "seeds": "--seeds", "resume": "--resume", "overwrite":
 """sweep()'s arguments as this command's flags (for its error messages)."""
 
 
-def seed_list(text: str) -> list[int]:
-    """argparse type of --seeds: '0-9', '0,3,5' or '0-4,7' (each a seed, ``_cli.seed``)."""
-    out: list[int] = []
-    for part in text.split(","):
-        lo, dash, hi = part.strip().partition("-")
-        first = _cli.seed(lo)
-        last = _cli.seed(hi) if dash else first
-        if last < first:
-            raise argparse.ArgumentTypeError(f"{part!r}: a range goes up (e.g. 0-9)")
-        out += range(first, last + 1)
-    if len(set(out)) < len(out):
-        raise argparse.ArgumentTypeError(f"{text!r} names a seed twice")
-    return out
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = _cli.parser(
         "python -m quadstep.sweep",
@@ -47,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
         "program; each run gets the run directory python -m quadstep.train would write.",
         epilog="Any config field can be set for every run with --set SECTION.FIELD=VALUE (repeatable).",
     )
-    p.add_argument("--seeds", type=seed_list, required=True, help="the runs' seeds: 0-9, 0,3,5 or 0-4,7")
+    p.add_argument("--seeds", required=True, help="the runs' seeds: 0-9, 0,3,5 or 0-4,7")
     p.add_argument(
         "--out", required=True, help="directory of the runs (seed<S>, or run<i>-seed<S> with --vary)"
     )
@@ -71,9 +56,11 @@ def _runs(args: argparse.Namespace) -> tuple[list[Any], list[int], list[Path]]:
     """(configs, seeds, run directories) of the command line: a run per --vary value and seed."""
     from quadstep.core import config as config_mod
     from quadstep.runs import rundir
+    from quadstep.studies import reproduction
 
     if args.resume and args.overwrite:
         raise RunError("--resume and --overwrite contradict each other; pass one of them")
+    args.seeds = reproduction.parse_seeds(args.seeds)
     key, values = None, [None]
     if args.vary:
         key, eq, text = args.vary.partition("=")
