@@ -31,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=int, default=0, help="devices to shard over (0: all)")
     _cli.add_cache_option(p)
     p.add_argument("--table-only", action="store_true", help="only rebuild the table and figures from OUT")
+    p.add_argument(
+        "--sweep",
+        action="store_true",
+        help="train the seeds as one compiled program (python -m quadstep.sweep; with the native "
+        "engine the same runs, bit for bit); each seed's wall time is then the whole sweep's",
+    )
     return p
 
 
@@ -56,7 +62,7 @@ def _main(argv: list[str] | None) -> int:
         _cli.enable_cache(args)
         reproduction.reproduce(
             cfg, seeds, args.out, force=args.force, native=not args.no_native,
-            n_devices=args.devices or None, table_only=args.table_only,
+            n_devices=args.devices or None, table_only=args.table_only, sweep=args.sweep,
         )  # fmt: skip
     except Interrupted as e:
         print(

@@ -66,9 +66,10 @@ class SweepEvolver:
 
     ``init()`` stacks the runs' generation-0 states; ``block(mx, state, keys, params, live,
     n_total)`` runs ``ga.generations_per_call`` generations of every live run (those at or
-    past n_total, or not live, keep their state).  ``keys`` and ``params`` (stacked, from
-    ``self.keys`` and ``self.params``) are arguments, not constants, so one compiled block
-    serves every sweep of these shapes.
+    past n_total, or not live, keep their state).  ``keys`` (stacked ``evolve.Keys``) are an
+    argument, so one compiled block serves every set of seeds; ``params`` (stacked strategy
+    params) too where the runs' params differ, while runs that share theirs (``shared``) get
+    them compiled in as constants, as a single run does (bit for bit: see the module).
     """
 
     def __init__(self, evolvers: list[evolve.Evolver]):

@@ -60,6 +60,7 @@ def sweep(
     keep_checkpoints: int = checkpoint.KEEP,
     plots: bool = True,
     video: bool = True,
+    n_devices: int | None = None,
     log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
     argv: list[str] | None = None,
     started: float | None = None,
@@ -72,8 +73,8 @@ def sweep(
       seeds: R seeds.
       outs: R run directories, or one directory that gets ``seed<S>`` (``run<i>-seed<S>``
         where seeds repeat) inside it.
-      resume, overwrite, checkpoint_every, keep_checkpoints, plots, video, log, argv,
-        started: as ``training.train``, for every run (resume: each from its newest
+      resume, overwrite, checkpoint_every, keep_checkpoints, plots, video, n_devices, log,
+        argv, started: as ``training.train``, for every run (resume: each from its newest
         checkpoint; runs at different generations go on together, finished ones are left).
 
     Raises:
@@ -88,7 +89,7 @@ def sweep(
     try:
         cfgs, seeds, outs = _runs(cfgs, seeds, outs)
         setups = [
-            training._setup(c, s, o, None, checkpoint_every, keep_checkpoints, started)
+            training._setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
             for c, s, o in zip(cfgs, seeds, outs, strict=True)
         ]
         _check_memory(setups)

@@ -228,6 +228,43 @@ def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, pla
     return record()
 
 
+def sweep_seeds(
+    cfg: Config, seeds: Sequence[int], out: Path, plans: dict[int, str], n_devices: int | None
+) -> None:
+    """Train, extend or resume the seeds ``plan_seed`` planned as sweeps (``quadstep.sweep``: the
+    runs of a sweep are one compiled program): one of the unfinished runs (resumed, bit for bit),
+    then one of the new ones.  Each seed's wall.json gets its sweep's seconds (shared by every
+    run in it: not the seed's own cost) added to what it had recorded."""
+    from quadstep.errors import Interrupted
+    from quadstep.runs import progress, sweeping
+
+    for seed in seeds:
+        if plans[seed] == "keep":
+            print(f"seed {seed}: {out / f'seed{seed}'} already holds this finished run; keeping it")
+    for resume, group in ((True, [s for s in seeds if plans[s] in ("resume", "extend")]),
+                          (False, [s for s in seeds if plans[s] == "train"])):  # fmt: skip
+        if not group:
+            continue
+        dirs = [out / f"seed{s}" for s in group]
+        before = [recorded_wall(d) if resume else 0.0 for d in dirs]
+        t0 = time.perf_counter()
+
+        def record(dirs=dirs, before=before, t0=t0) -> None:
+            for d, b in zip(dirs, before, strict=True):
+                if d.is_dir():
+                    atomic.atomic_write_json(d / WALL, {"wall_s": round(b + time.perf_counter() - t0, 1)})
+
+        try:
+            sweeping.sweep(
+                cfg, group, dirs, resume=resume, overwrite=not resume, video=False, n_devices=n_devices,
+                log=progress.Reporter(mode="lines"), argv=[sys.executable, *sys.argv],
+            )  # fmt: skip
+        except Interrupted:
+            record()
+            raise
+        record()
+
+
 class Judgement(NamedTuple):
     """A finished run judged as the reproduction does.
 
@@ -402,6 +439,7 @@ def reproduce(
     native: bool = True,
     n_devices: int | None = None,
     table_only: bool = False,
+    sweep: bool = False,
     log: Any = print,
 ) -> list[dict[str, Any]]:
     """Train (or keep, extend or resume: ``plan_seed``) every seed's run in OUT/seedN, judge
@@ -409,7 +447,8 @@ def reproduce(
 
     Every seed is planned before any is trained: RunError before any training if a seed's
     directory holds a run of another config or seed, or something that is not a usable
-    run (``plan_seed``).  With ``table_only`` nothing is trained and a finished run of
+    run (``plan_seed``).  ``sweep``: train the seeds as one compiled program (``sweep_seeds``),
+    the same runs, bit for bit, with the native engine.  With ``table_only`` nothing is trained and a finished run of
     another seed is refused before any is judged.  RunError if no seed has a finished run."""
     from quadstep.core import config as config_mod
     from quadstep.runs.run import load
@@ -427,7 +466,9 @@ def reproduce(
         plans = {seed: plan_seed(cfg, seed, out / f"seed{seed}", force) for seed in seeds}
         out.mkdir(parents=True, exist_ok=True)
         config_mod.save(cfg, out / rundir.CONFIG)  # the config the seeds were trained with
-        for seed in seeds:
+        if sweep:
+            sweep_seeds(cfg, seeds, out, plans, n_devices)
+        for seed in seeds if not sweep else ():
             train_seed(cfg, seed, out / f"seed{seed}", n_devices, plans[seed])
     rows, helds, worlds = [], {}, {}
     for seed in seeds:

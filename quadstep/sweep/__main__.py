@@ -105,8 +105,9 @@ def _main(argv: list[str] | None) -> int:
             )  # fmt: skip
             report(f"wrote {len(outs)} runs in {args.out}")
     except Interrupted as e:
-        hint = shlex.join(["python", "-m", "quadstep.sweep", *(sys.argv[1:] if argv is None else argv)])
-        print(f"{e}; resume with: {hint} --resume", file=sys.stderr)
+        given = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--overwrite", "--resume")]
+        hint = shlex.join(["python", "-m", "quadstep.sweep", *given, "--resume"])
+        print(f"{e}; resume with: {hint}", file=sys.stderr)
         return e.exit_code
     except QuadstepError as e:
         return _cli.error(e, FLAGS)
