@@ -116,9 +116,10 @@ def test_a_sweep_of_three_seeds_is_the_three_runs_made_one_by_one(one_by_one, sw
 
 
 def test_an_interrupted_sweep_resumes_to_the_uninterrupted_one(cfg, swept, tmp_path):
-    """SIGINT after the first block: every run checkpoints; resume=True ends where the
-    uninterrupted sweep did, also for a run that lost its checkpoint and starts again from
-    generation 0 while the others resume at generation 2 (runs at different generations)."""
+    """SIGINT after the first block: every run checkpoints; resuming ends where the
+    uninterrupted sweep did: a sweep of two of the runs, one of which lost its checkpoint
+    and starts again from generation 0 while the other resumes at generation 2 (runs at
+    different generations), and ``train(resume=True)`` of the third, alone."""
     sent = []
 
     def log(line):
@@ -130,9 +131,12 @@ def test_an_interrupted_sweep_resumes_to_the_uninterrupted_one(cfg, swept, tmp_p
         sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=log)
     assert e.value.generation == cfg.ga.generations_per_call
     assert all(checkpoint.listing(tmp_path / f"seed{s}") for s in SEEDS)
-    for _, p in checkpoint.listing(tmp_path / "seed1"):  # that run starts again, the others go on
+    for _, p in checkpoint.listing(tmp_path / "seed1"):  # that run starts again, seed 0 goes on
         p.unlink()
-    sweep(cfg, SEEDS, tmp_path, resume=True, plots=False, video=False, log=None)
+    sweep(cfg, SEEDS[:2], tmp_path, resume=True, plots=False, video=False, log=None)
+    training.train(
+        cfg, SEEDS[2], tmp_path / f"seed{SEEDS[2]}", resume=True, plots=False, video=False, log=None
+    )
     for s, b in zip(SEEDS, swept, strict=True):
         _same_run(tmp_path / f"seed{s}", b)
 
