@@ -200,3 +200,39 @@ def test_the_command_line_refuses_runs_of_other_shapes_in_one_line(tmp_path, cac
     assert not out.exists()
     p = run_cli("sweep", ["--seeds", "x-1", "--out", str(out)], cache_dir)
     assert p.returncode == 2 and "--seeds" in p.stderr and "e.g. 0-9" in p.stderr, p.stderr
+
+
+def test_a_run_that_stops_at_success_waits_frozen_while_the_others_go_on(
+    cfg, one_by_one, tmp_path, monkeypatch
+):
+    """Seed 1's check is made to pass after its first block (the check only: the physics and
+    the GA are real): it stops there, its state that of generation 2 of its run alone, while
+    seeds 0 and 2 go on, bit for bit their runs alone."""
+    from quadstep.runs import until_success
+
+    real = until_success.SuccessCheck
+
+    class SeedOnePasses(real):
+        def __init__(self, world, cfg, seed):
+            super().__init__(world, cfg, seed)
+            self.seed = seed
+
+        def __call__(self, state):
+            rate = super().__call__(state)
+            return 1.0 if self.seed == 1 else rate
+
+    monkeypatch.setattr(until_success, "SuccessCheck", SeedOnePasses)
+    sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=None)
+    for i in (0, 2):
+        _same_run(one_by_one[i], tmp_path / f"seed{SEEDS[i]}")
+    stopped, alone = tmp_path / "seed1", one_by_one[1]
+    rows, rows_alone = _rows(stopped), _rows(alone)
+    assert len(rows) == cfg.ga.generations_per_call and rows[-1]["validation_success"] == 1.0
+    drop = lambda rs: [{k: v for k, v in r.items() if k != "validation_success"} for r in rs]  # noqa: E731
+    assert drop(rows) == drop(rows_alone[: len(rows)])
+    assert json.loads((stopped / rundir.SUMMARY).read_text())["until_success"]["stopped"]
+    at_stop = checkpoint.read(checkpoint.path_for(alone, cfg.ga.generations_per_call))[0]
+    final = checkpoint.read(checkpoint.listing(stopped)[0][1])[0]
+    for k in final:
+        if k.startswith("state."):
+            assert np.array_equal(final[k], at_stop[k], equal_nan=True), k
