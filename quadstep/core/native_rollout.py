@@ -109,8 +109,9 @@ class NativeRollout:
             raise ValueError(f"genomes have shape {genomes.shape}; this batch runs ({p}, {cfg.ann.n_genes})")
         qpos0 = np.asarray(starts.qpos, np.float64)
         own = qpos0.ndim == 3  # each genome its own starts
-        if qpos0.shape != ((p,) if own else ()) + (k, world.model.nq):
-            raise ValueError(f"starts.qpos has shape {qpos0.shape}; this batch runs ({k}, {world.model.nq})")
+        want = ((p,) if own else ()) + (k, world.model.nq)
+        if qpos0.shape != want:
+            raise ValueError(f"starts.qpos has shape {qpos0.shape}; this batch runs {want}")
         b, state = self.batch, self._state
         drawn = self._set_terrain(starts.terrain)
         step_x = None if drawn is None else drawn.face_x
