@@ -1,13 +1,14 @@
 #!/bin/bash
-# One quadstep run over several nodes with Slurm: one task per node, each using its node's
-# devices (GPUs, or every core on CPU). jax.distributed reads the layout from Slurm, so
-# quadstep.train takes no process flags here. Submit with: sbatch experiments/slurm.sh
+# One quadstep run over several nodes with Slurm. jax.distributed reads the layout from Slurm,
+# so quadstep.train takes no process flags here. On CPU nodes: one task per node (it uses
+# every core it is given). On GPU nodes: one task per GPU (JAX's Slurm detection gives each
+# task the GPU of its SLURM_LOCALID). Submit with: sbatch experiments/slurm.sh
 #SBATCH --job-name=quadstep
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=1
 #SBATCH --cpus-per-task=16
 #SBATCH --time=01:00:00
-##SBATCH --gpus-per-node=1          # on GPU nodes (install with: uv sync --extra cuda)
+##SBATCH --gpus-per-node=4          # on GPU nodes, with --ntasks-per-node=4 (uv sync --extra cuda)
 set -euo pipefail
 cd "${SLURM_SUBMIT_DIR:-.}"
 OUT=${OUT:-runs/slurm-$SLURM_JOB_ID}   # on a filesystem every node shares (process 0 writes it)

@@ -58,7 +58,7 @@ class Cluster:
     init_timeout_s: float = 300.0
 
     @staticmethod
-    def detect() -> Cluster | None:
+    def detect(timeout_s: float = 20.0) -> Cluster | None:
         """The layout a cluster launcher set (``srun`` under Slurm, ``mpirun`` of Open MPI), or
         None for a single process. JAX reads the rest (the coordinator) itself."""
         for size, rank in (
@@ -69,7 +69,7 @@ class Cluster:
             if n and n.isdigit() and int(n) > 1 and os.environ.get(rank, "").isdigit():
                 if size == "SLURM_NTASKS" and "SLURM_STEP_ID" not in os.environ:
                     continue  # an sbatch script itself, not a task that srun started
-                return Cluster(num_processes=int(n), process_id=int(os.environ[rank]))
+                return Cluster(num_processes=int(n), process_id=int(os.environ[rank]), timeout_s=timeout_s)
         return None
 
     def check(self) -> None:
@@ -85,21 +85,28 @@ class Cluster:
             host, _, port = c.rpartition(":")
             if not host or not port.isdigit() or not 0 < int(port) < 65536:
                 raise RunError(f"coordinator={c!r}: give HOST:PORT of process 0 (e.g. 10.0.0.1:12355)")
-        if self.timeout_s <= 2 * HEARTBEAT_S:
-            raise RunError(f"timeout_s={self.timeout_s}: must be above {2 * HEARTBEAT_S} s (two heartbeats)")
+        if not 2 * HEARTBEAT_S < self.timeout_s < 24 * 3600:  # NaN and inf too
+            raise RunError(
+                f"timeout_s={self.timeout_s}: give seconds above {2 * HEARTBEAT_S} (two heartbeats)"
+            )
 
 
 _state: dict[str, Any] = {}
 
 
-def initialize(cluster: Cluster | None = None) -> bool:
+def initialize(cluster: Cluster | None = None, detect: bool = False) -> bool:
     """Join the run's processes (``jax.distributed.initialize``) and start the watchdog.
 
-    cluster: the layout (None: ``Cluster.detect()``). Returns whether this is a multi-process
-    run. Call it before anything runs on a device; a second call with the same layout is a
-    no-op. Raises RunError for a bad layout, DeviceError when JAX has already started.
+    cluster: the layout; None: the one already joined, else (with detect) the one
+    ``Cluster.detect()`` finds, else a single process. Returns whether this is a multi-process
+    run. Call it before anything runs on a device; a second call with the same layout, or
+    with None, is a no-op. Raises RunError for a bad layout, DeviceError when JAX has already
+    started.
     """
-    cluster = cluster if cluster is not None else Cluster.detect()
+    if cluster is None and _state.get("cluster") is not None:
+        return True
+    if cluster is None and detect:
+        cluster = Cluster.detect()
     if cluster is None or (cluster.num_processes or 1) == 1 and cluster.coordinator is None:
         return process_count() > 1
     cluster.check()
@@ -131,6 +138,9 @@ def initialize(cluster: Cluster | None = None) -> bool:
     jax.config.update("jax_default_device", jax.local_devices()[0])
     _state["cluster"] = cluster
     _state["watchdog"] = Watchdog(cluster.timeout_s)
+    # the hosts, once, here: every process joins alike, whatever it is later given (an engine
+    # that differs must reach agree(), not wait in a gather the others never make)
+    _state["hosts"] = gather("host", socket.gethostname())
     return True
 
 
@@ -162,7 +172,7 @@ def layout() -> dict[str, Any]:
     import jax
 
     n = process_count()
-    hosts = gather("host", socket.gethostname()) if n > 1 else [socket.gethostname()]
+    hosts = _state["hosts"] if n > 1 else [socket.gethostname()]
     return {
         "processes": n,
         "per_process": [
@@ -176,7 +186,7 @@ def local_processes() -> int:
     """Processes of the run on this host (they share its cores)."""
     if process_count() == 1:
         return 1
-    return gather("host", socket.gethostname()).count(socket.gethostname())
+    return _state["hosts"].count(socket.gethostname())
 
 
 # the key-value store: every process calls these in the same order, with the same names
@@ -236,8 +246,9 @@ def agree(what: dict[str, Any]) -> None:
         return
     every = gather("agree", what)
     for p, theirs in enumerate(every):
+        keys = sorted(set(every[0]) | set(theirs))  # a field only one of them has differs too
         diff = [
-            f"{k}: {every[0].get(k)!r} != {theirs.get(k)!r}" for k in what if every[0].get(k) != theirs.get(k)
+            f"{k}: {every[0].get(k)!r} != {theirs.get(k)!r}" for k in keys if every[0].get(k) != theirs.get(k)
         ]
         if diff:
             raise RunError(

@@ -36,6 +36,7 @@ FLAGS = {
     "num_processes": "--num-processes",
     "process_id": "--process-id",
     "coordinator": "--coordinator",
+    "timeout_s": "--peer-timeout",
 }
 """train()'s arguments as this command's flags (for its error messages)."""
 
@@ -113,7 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
         "several processes (jax.distributed; under srun or mpirun they are detected: give none)",
         "every process runs this same command, each with its own --process-id; process 0 writes --out",
     )
-    g.add_argument("--num-processes", type=_cli.count, default=None, metavar="N", help="processes in the run")
+    g.add_argument(
+        "--num-processes", type=_cli.count, default=None, metavar="N",
+        help="processes in the run (1 alone: one process, even under srun or mpirun)",
+    )  # fmt: skip
     g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process, 0 to N - 1")
     g.add_argument(
         "--coordinator", default=None, metavar="HOST:PORT", help="process 0's host and a free port"
@@ -198,10 +202,13 @@ def _early_parser() -> argparse.ArgumentParser:
 
 
 def _cluster(args: argparse.Namespace) -> distributed.Cluster | None:
-    """The process layout of the flags (None: none given; ``srun`` or ``mpirun`` may set it)."""
+    """The process layout of the flags: none given, the one ``srun`` or ``mpirun`` set (None:
+    one process); ``--num-processes 1`` alone, one process whatever launched it."""
     given = (args.num_processes, args.process_id, args.coordinator)
     if all(v is None for v in given):
-        return None
+        return distributed.Cluster.detect(args.peer_timeout)
+    if args.num_processes == 1 and args.process_id in (None, 0) and args.coordinator is None:
+        return distributed.Cluster(num_processes=1)
     if any(v is None for v in given):
         raise RunError("--num-processes, --process-id and --coordinator go together; give all three")
     c = distributed.Cluster(
@@ -265,12 +272,14 @@ def _main(argv: list[str] | None) -> int:
         )
         return e.exit_code
     except QuadstepError as e:
+        distributed.failed(e)  # the other processes stop at once, naming this one
         return _cli.error(e, FLAGS)
     except KeyboardInterrupt:
         resumable = out is not None and (out / rundir.CONFIG).is_file()
         print(f"interrupted{'; resume with: ' + _resume_hint(out) if resumable else ''}", file=sys.stderr)
         return _cli.stop_code()
     except OSError as e:  # a full disk, a directory that went away: what was written stays
+        distributed.failed(e)
         resumable = out is not None and (out / rundir.CONFIG).is_file()
         return _cli.io_error(e, f"once fixed, resume with: {_resume_hint(out)}" if resumable else "")
     return 0
@@ -294,6 +303,8 @@ def _exit(code: int) -> None:
     """End the command; a multi-process run that failed skips JAX's shutdown, whose barrier
     would wait for processes that are gone (``_cli.exit_process`` otherwise)."""
     if code and distributed.process_count() > 1:
+        if distributed.is_main():  # the store dies with process 0: let the others read why first
+            time.sleep(2.5 * distributed.HEARTBEAT_S)
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

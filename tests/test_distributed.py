@@ -121,17 +121,38 @@ def test_a_killed_process_stops_the_other_and_the_run_resumes_as_one_process_mak
     assert meta["resumes"][0]["generation"] >= 2
 
 
-def test_processes_started_with_other_configs_are_refused_before_anything_is_written(cache_dir, tmp_path):
+@pytest.mark.parametrize(
+    ("other", "named"),
+    [(["--set", "ga.mutation_std=0.1"], "ga.mutation_std"), (["--engine", "mjx"], "engine")],
+)
+def test_processes_started_with_other_configs_are_refused_before_anything_is_written(
+    other, named, cache_dir, tmp_path
+):
+    """Every process refuses, naming the field; an engine that differs too (its processes
+    build other things before the agreement, and must still reach it)."""
     out = tmp_path / "run"
     base = [*TINY_TRAIN, "--out", str(out), "--no-video", "--no-plots", "-q"]
-    results = _wait(_launch([base, [*base, "--set", "ga.mutation_std=0.1"]], cache_dir))
+    results = _wait(_launch([base, [*base, *other]], cache_dir), timeout=120)
     for rc, _, err in results:
         assert rc == 2, err
         line = err.strip().splitlines()[-1]
-        assert line.startswith("error: process 1 was started with another run") and "mutation_std" in line, (
-            err
-        )
+        assert line.startswith("error: process 1 was started with another run") and named in line, err
     assert not out.exists()
+
+
+def test_a_launcher_layout_is_detected_and_one_process_can_opt_out(monkeypatch):
+    monkeypatch.setenv("SLURM_NTASKS", "4")
+    monkeypatch.setenv("SLURM_PROCID", "2")
+    monkeypatch.delenv("SLURM_STEP_ID", raising=False)
+    assert distributed.Cluster.detect() is None, "an sbatch script itself is no task of srun"
+    monkeypatch.setenv("SLURM_STEP_ID", "0")
+    assert distributed.Cluster.detect(30.0) == distributed.Cluster(4, 2, timeout_s=30.0)
+    import quadstep.train as train_cli  # the command line (quadstep.train is also the function)
+
+    args = train_cli.build_parser().parse_args(["--num-processes", "1"])
+    assert train_cli._cluster(args) == distributed.Cluster(num_processes=1)  # one process, not 4
+    with pytest.raises(distributed.RunError, match="give seconds above"):
+        distributed.Cluster(2, 0, "h:1", timeout_s=float("nan")).check()
 
 
 @pytest.mark.parametrize("flags", [["--num-processes", "2"], ["--num-processes", "2", "--process-id", "2",
