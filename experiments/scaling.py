@@ -103,10 +103,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", default="runs/scaling", help="where the runs and scaling.json go")
     args = p.parse_args(argv)
-    seeds = []
-    for part in args.seeds.split(","):
-        a, _, b = part.partition("-")
-        seeds += list(range(int(a), int(b or a) + 1))
+    from quadstep.errors import QuadstepError
+    from quadstep.studies import reproduction
+
+    try:
+        seeds = reproduction.parse_seeds(args.seeds)
+    except QuadstepError as e:
+        p.error(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     shape = ["--set", f"ga.generations={args.generations}", "--set", "ga.until_success=false"]
