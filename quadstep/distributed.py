@@ -125,6 +125,8 @@ def initialize(cluster: Cluster | None = None, detect: bool = False) -> bool:
             "evosax or quadstep.default_config() does): call quadstep.distributed.initialize("
             "Cluster(...)) first thing in the program"
         )
+    if cluster.coordinator is not None:
+        _reach(cluster)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(
         cluster.coordinator,
@@ -142,6 +144,42 @@ def initialize(cluster: Cluster | None = None, detect: bool = False) -> bool:
     # that differs must reach agree(), not wait in a gather the others never make)
     _state["hosts"] = gather("host", socket.gethostname())
     return True
+
+
+def _reach(cluster: Cluster) -> None:
+    """RunError, in one line, for what would otherwise end in JAX's abort and stack trace: a
+    coordinator host that does not resolve, process 0's port taken on its host, or (any other
+    process) no coordinator answering within ``init_timeout_s``."""
+    host, _, port = cluster.coordinator.rpartition(":")
+    host, port = host.strip("[]"), int(port)
+    try:
+        socket.getaddrinfo(host, port)
+    except OSError as e:
+        raise RunError(f"coordinator {cluster.coordinator}: host {host!r} does not resolve ({e})") from None
+    if cluster.process_id == 0:  # the coordinator serves on every interface of this host
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("", port))
+            except OSError as e:
+                raise RunError(
+                    f"process 0 cannot serve the coordinator {cluster.coordinator}: port {port} on this "
+                    f"host is taken ({e.strerror}); give every process a free port"
+                ) from None
+        return
+    deadline = time.monotonic() + cluster.init_timeout_s
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=2).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise RunError(
+                    f"process {cluster.process_id}: no coordinator answered at {cluster.coordinator} "
+                    f"within {cluster.init_timeout_s:g} s; start process 0 with the same coordinator, "
+                    "on the host it names"
+                ) from None
+            time.sleep(0.5)
 
 
 def process_count() -> int:

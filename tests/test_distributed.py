@@ -163,6 +163,24 @@ def test_a_bad_process_layout_is_refused_in_one_line(flags, cache_dir, tmp_path)
     assert not (tmp_path / "run").exists()
 
 
+def test_a_coordinator_that_cannot_serve_or_answer_is_one_line_not_an_abort(cache_dir, tmp_path):
+    """JAX itself aborts with a stack trace on both; quadstep checks the socket first."""
+    with socket.socket() as taken:
+        taken.bind(("", 0))
+        taken.listen()
+        busy = f"127.0.0.1:{taken.getsockname()[1]}"
+        p = run_cli("train", [*TINY_TRAIN, "--out", str(tmp_path / "run"), "--num-processes", "2",
+                              "--process-id", "0", "--coordinator", busy], cache_dir)  # fmt: skip
+    assert p.returncode == 2 and p.stderr.startswith("error: ") and "is taken" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+    code = (
+        "from quadstep import distributed as d\n"
+        f"d.initialize(d.Cluster(2, 1, '127.0.0.1:{_port()}', init_timeout_s=1))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert p.returncode != 0 and "no coordinator answered" in p.stderr and "Check failure" not in p.stderr
+
+
 def test_two_mjx_processes_compute_the_generations_of_one_process_with_two_devices(
     tiny_evolver, cache_dir, tmp_path
 ):

@@ -95,6 +95,8 @@ def test_a_step_above_the_hips_is_built_with_a_warning():
     with pytest.warns(UserWarning, match="cannot reach"):
         w = world_mod.load(world_mod.WorldConfig(step_height_ratio=1.2))
     assert w.step_height == pytest.approx(1.2 * w.leg_b_length)
+    with pytest.warns(UserWarning, match=r"height_max=1.0.*cannot reach"):
+        config.validate(_cfg({"rollout.random_terrain": True, "rollout.height_max": 1.0}))
 
 
 def test_the_papers_world_draws_no_terrain_and_drawing_keeps_the_starts():

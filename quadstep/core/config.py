@@ -19,6 +19,7 @@ import difflib
 import hashlib
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -297,6 +298,12 @@ def _check_drawn_terrain(cfg: Config) -> None:
     r = cfg.rollout
     if not r.random_terrain:
         return
+    if r.height_max > world_mod.REACH_RATIO:
+        warnings.warn(
+            f"rollout.height_max={r.height_max}: drawn steps (or stairs) higher than "
+            f"{world_mod.REACH_RATIO:g} x leg B are above the hips; the legs cannot reach their top",
+            stacklevel=3,
+        )
     for ratio in (r.height_min, r.height_max):
         for x in (cfg.world.step_x - r.step_x_noise, cfg.world.step_x + r.step_x_noise):
             try:
