@@ -149,6 +149,8 @@ def test_runs_of_other_shapes_are_refused_and_nothing_is_written(cfg, tmp_path):
         sweep(cfg, [0, 1], [tmp_path / "a", tmp_path / "a"], log=None)
     with pytest.raises(RunError, match="2 configs for 3 seeds"):
         sweep([cfg, cfg], [0, 1, 2], tmp_path / "runs", log=None)
+    with pytest.raises(RunError, match="compact=nan: give a fraction"):
+        sweep(cfg, [0, 1], tmp_path / "runs", log=None, compact=float("nan"))
     assert not (tmp_path / "runs").exists() and not (tmp_path / "a").exists()
 
 
@@ -202,12 +204,14 @@ def test_the_command_line_refuses_runs_of_other_shapes_in_one_line(tmp_path, cac
     assert p.returncode == 2 and "--seeds" in p.stderr and "e.g. 0-9" in p.stderr, p.stderr
 
 
+@pytest.mark.parametrize("compact", [0.5, 1.0], ids=["frozen", "regrouped"])
 def test_a_run_that_stops_at_success_waits_frozen_while_the_others_go_on(
-    cfg, one_by_one, tmp_path, monkeypatch
+    compact, cfg, one_by_one, tmp_path, monkeypatch
 ):
     """Seed 1's check is made to pass after its first block (the check only: the physics and
     the GA are real): it stops there, its state that of generation 2 of its run alone, while
-    seeds 0 and 2 go on, bit for bit their runs alone."""
+    seeds 0 and 2 go on, bit for bit their runs alone: in the batch of three (2 of 3 live is
+    above compact=0.5), or in a batch of two re-formed and compiled again (compact=1)."""
     from quadstep.runs import until_success
 
     real = until_success.SuccessCheck
@@ -222,7 +226,9 @@ def test_a_run_that_stops_at_success_waits_frozen_while_the_others_go_on(
             return 1.0 if self.seed == 1 else rate
 
     monkeypatch.setattr(until_success, "SuccessCheck", SeedOnePasses)
-    sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=None)
+    lines = []
+    sweep(cfg, SEEDS, tmp_path, plots=False, video=False, log=lines.append, compact=compact)
+    assert any("batch re-formed" in x for x in lines) == (compact == 1.0), lines
     for i in (0, 2):
         _same_run(one_by_one[i], tmp_path / f"seed{SEEDS[i]}")
     stopped, alone = tmp_path / "seed1", one_by_one[1]

@@ -10,8 +10,9 @@ computes what ``train`` with run r's config and seed computes:
   block(mx, state (R, ...), keys (R,), params (R, ...), live (R,), n_total) -> (state, metrics (T, R, ...))
 
 ``live`` freezes a run (a run that stopped at success keeps its state; its episodes
-are still computed, being part of the one batch, and thrown away); a block in which
-no run is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
+are still computed, being part of the one batch, and thrown away, until
+``quadstep.runs.sweeping`` re-forms the batch of the live runs); a block in which no run
+is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
 its shard_map); the native engine runs all R x P x K episodes as one ``mujoco.batch``
 (``native_evaluate``), each run's genomes from that run's starts.
 

@@ -14,8 +14,11 @@ What differs from R runs made one by one: the wall-clock columns (the block's se
 are every run's: wall_s is the sweep's seconds per generation, env_steps_per_s a run's
 steps over them) and run.json's timings and its "sweep" record.  A run that stopped at
 success is frozen (its state no longer changes) while the others go on; its episodes are
-still computed, being part of the one batch, until every run has stopped or reached
-``ga.generations``.
+still computed, being part of the one batch, until at most ``compact`` (a half by default)
+of the batch's runs still evolve: the batch is then re-formed of those alone (one more
+compile, of fewer runs; natively each run still computes, bit for bit, what it computes
+alone).  On a CPU, where every episode costs, that saves most of the frozen runs' time; on a
+GPU that a sweep does not saturate, ``compact=0`` keeps the one compiled program.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ def sweep(
     log: progress.Reporter | Callable[[str], Any] | str | None = "auto",
     argv: list[str] | None = None,
     started: float | None = None,
+    compact: float = 0.5,
 ) -> list[Run]:
     """Train R runs as one compiled program; return them (``quadstep.load`` of each out).
 
@@ -76,6 +80,8 @@ def sweep(
       resume, overwrite, checkpoint_every, keep_checkpoints, plots, video, n_devices, log,
         argv, started: as ``training.train``, for every run (resume: each from its newest
         checkpoint; runs at different generations go on together, finished ones are left).
+      compact: once at most this fraction of the batch's runs is still evolving, the batch is
+        re-formed (and compiled again) of those alone; 0: never, 1: whenever a run stops.
 
     Raises:
       ConfigError, RunError, CheckpointError for bad input, before any run directory is
@@ -87,6 +93,8 @@ def sweep(
     own_reporter = isinstance(log, str)
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
     try:
+        if not 0 <= compact <= 1:  # NaN too
+            raise RunError(f"compact={compact}: give a fraction of the runs, 0 (never) to 1")
         cfgs, seeds, outs = _runs(cfgs, seeds, outs)
         setups = [
             training._setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
@@ -106,7 +114,7 @@ def sweep(
             if todo:
                 _run(
                     [setups[i] for i in todo], [starts[i] for i in todo], [logs[i] for i in todo],
-                    held, resume, plots, video, reporter,
+                    held, resume, plots, video, reporter, compact,
                 )  # fmt: skip
     finally:
         if own_reporter:
@@ -176,50 +184,42 @@ def _run_log(reporter: progress.Reporter, s) -> progress.Reporter:
     return progress.Reporter(mode, emit=lambda line: reporter(f"[{tag}] {line}"))
 
 
-def _run(setups, starts, logs, held, resume, plots, video, reporter) -> None:
+def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) -> None:
     """Compile the runs' block, write each run's first files, evolve them together, finish each."""
-    import jax
-    import numpy as np
-
-    from quadstep.core import sweep as core_sweep
-
     cfg = setups[0].cfg
     initial = [training._initial(s, st) for s, st in zip(setups, starts, strict=True)]
     mx = initial[0][0]
-    ev = core_sweep.SweepEvolver([s.evolver for s in setups])
-    state = core_sweep.stack([st for _, st in initial])
-    if ev.replicated is not None:
-        state = jax.device_put(state, ev.replicated)
-    live = np.array([int(st.generation) < cfg.ga.generations and not start.stopped
-                     for (_, st), start in zip(initial, starts, strict=True)])  # fmt: skip
-    total = np.int32(cfg.ga.generations)
-    block = None
-    if live.any():
-        t0 = time.perf_counter()
+    states = [st for _, st in initial]
+    live = [int(st.generation) < cfg.ga.generations and not start.stopped
+            for st, start in zip(states, starts, strict=True)]  # fmt: skip
+    batch = None
+    if any(live):
         reporter(f"compiling {cfg.ga.generations_per_call} generations of {len(setups)} runs as one call...")
-        block = ev.block.lower(mx, state, ev.keys, ev.params, live, total).compile()
-        compile_s = round(time.perf_counter() - t0, 2)
+        runs = list(range(len(setups)))
+        if 0 < compact and sum(live) <= compact * len(runs):  # a resumed sweep: the live runs alone
+            runs = [r for r in runs if live[r]]
+        batch = _Batch(setups, runs, states, [live[r] for r in runs], mx)
         reporter(
             f"sweep of {len(setups)} runs: population {cfg.ga.population} x {cfg.rollout.n_starts} starts "
-            f"each, compiled in {compile_s:.1f} s -> {', '.join(str(s.out) for s in setups)}"
+            f"each, compiled in {batch.compile_s:.1f} s -> {', '.join(str(s.out) for s in setups)}"
         )
     for i, (s, start) in enumerate(zip(setups, starts, strict=True)):
-        if block is not None:
-            start.meta["compile_s"] = compile_s
+        if batch is not None:
+            start.meta["compile_s"] = batch.compile_s
         start.meta["sweep"] = {"runs": len(setups), "index": i, "outs": [str(x.out) for x in setups]}
         training._begin(s, start, held)
     histories = [st.history for st in starts]
     run_s = 0.0
-    if block is not None:
-        state, histories, run_s = _evolve(setups, starts, logs, mx, state, block, ev, live)
+    if batch is not None:
+        states, histories, run_s = _evolve(setups, starts, logs, batch, states, compact, reporter)
     shared = None
     for i, (s, start, lg) in enumerate(zip(setups, starts, logs, strict=True)):
-        if block is None:
+        if batch is None:
             lg("resumed: every generation is done or it had stopped at success; finishing the run")
         shared = shared or _analyser(s)
         an = copy.copy(shared)
         an.cfg = s.cfg  # the same episodes (the configs differ only in ga values), the run's own config
-        training._finish(s, start.meta, core_sweep.unstack(state, i), start.metrics, histories[i], run_s,
+        training._finish(s, start.meta, states[i], start.metrics, histories[i], run_s,
                          resume, plots, video, lg, an=an)  # fmt: skip
 
 
@@ -229,37 +229,73 @@ def _analyser(s):
     return analysis.Analyser(s.world, s.cfg)
 
 
-def _evolve(setups, starts, logs, mx, state, block, ev, live) -> tuple[Any, list, float]:
-    """The host loop: the block for all runs, then each live run's rows, check and checkpoint.
-    Returns (the stacked final state, each run's best-so-far history, seconds)."""
-    import jax
+class _Batch:
+    """The compiled block of some of the sweep's runs (``runs``: their indices), with their
+    stacked state on the devices; ``live`` (one per batch run) is False for a frozen run."""
 
-    from quadstep.core import sweep as core_sweep
+    def __init__(self, setups, runs: list[int], states: list, live: list[bool], mx):
+        import jax
+        import numpy as np
+
+        from quadstep.core import sweep as core_sweep
+
+        t0 = time.perf_counter()
+        self.runs, self.mx = runs, mx
+        self.ev = core_sweep.SweepEvolver([setups[r].evolver for r in runs])
+        self.state = core_sweep.stack([states[r] for r in runs])
+        if self.ev.replicated is not None:
+            self.state = jax.device_put(self.state, self.ev.replicated)
+        self.live = np.array(live)
+        self.total = np.int32(setups[0].cfg.ga.generations)
+        self.block = self.ev.block.lower(
+            mx, self.state, self.ev.keys, self.ev.params, self.live, self.total
+        ).compile()
+        self.compile_s = round(time.perf_counter() - t0, 2)
+
+    def step(self) -> Any:
+        """The block's generations for every live run: their metrics (T, R, ...) on the host."""
+        import jax
+
+        self.state, m = self.block(self.mx, self.state, self.ev.keys, self.ev.params, self.live, self.total)
+        return jax.device_get(m)
+
+    def unstack(self, b: int) -> Any:
+        from quadstep.core import sweep as core_sweep
+
+        return core_sweep.unstack(self.state, b)
+
+
+def _evolve(
+    setups, starts, logs, batch: _Batch, states: list, compact: float, reporter
+) -> tuple[list, list, float]:
+    """The host loop: the block for the batch's runs, then each live run's rows, check and
+    checkpoint; the batch re-formed of the live runs once they are at most ``compact`` of it.
+    Returns (each run's final state, each run's best-so-far history, seconds)."""
+    import jax
 
     cfg = setups[0].cfg
     total = cfg.ga.generations
-    at = [int(g) for g in jax.device_get(state.generation)]
-    loops = [training._Loop(s, st.metrics, list(st.history), last_ckpt=g)
-             for s, st, g in zip(setups, starts, at, strict=True)]  # fmt: skip
+    loops = [training._Loop(s, st.metrics, list(st.history), last_ckpt=int(x.generation))
+             for s, st, x in zip(setups, starts, states, strict=True)]  # fmt: skip
     checks = [until_success.SuccessCheck(s.world, s.cfg, s.seed) if s.cfg.ga.until_success else None
               for s in setups]  # fmt: skip
-    live = live.copy()
+    states = list(states)
     with training.deferred_signals() as caught, contextlib.ExitStack() as files:
         fhs = [files.enter_context(open(s.out / rundir.METRICS, "a", newline="")) for s in setups]
         writers = [rundir.metrics_appender(fh) for fh in fhs]
         t_run = time.perf_counter()
-        while live.any():
+        while batch.live.any():
             t = time.perf_counter()
-            state, m = block(mx, state, ev.keys, ev.params, live, total)
-            m = jax.device_get(m)
+            m = batch.step()
             wall = time.perf_counter() - t
-            for r in [int(i) for i in live.nonzero()[0]]:
+            for b in [int(i) for i in batch.live.nonzero()[0]]:
+                r = batch.runs[b]
                 s, loop, check = setups[r], loops[r], checks[r]
-                run_state = core_sweep.unstack(state, r)
+                states[r] = run_state = batch.unstack(b)
                 t_check = time.perf_counter()
                 rate = check(run_state) if check else None
                 loop.check_s += time.perf_counter() - t_check
-                loop.record(jax.tree.map(lambda x: x[:, r], m), wall, writers[r], rate)  # noqa: B023
+                loop.record(jax.tree.map(lambda x: x[:, b], m), wall, writers[r], rate)  # noqa: B023
                 fhs[r].flush()
                 succeeded = check is not None and until_success.reached(s.cfg, rate)
                 loop.save(run_state, force=bool(caught) or succeeded)
@@ -267,14 +303,24 @@ def _evolve(setups, starts, logs, mx, state, block, ev, live) -> tuple[Any, list
                 if succeeded:
                     logs[r](f"stopping at success: a candidate succeeds from at least {rate:.0%} of the "
                             f"validation starts after generation {int(run_state.generation) - 1}")  # fmt: skip
-                live[r] = not succeeded and int(run_state.generation) < s.cfg.ga.generations
+                batch.live[b] = not succeeded and int(run_state.generation) < s.cfg.ga.generations
             if caught:  # every run that evolved in the block checkpoints (a signal may land mid-loop)
                 for r, loop in enumerate(loops):
-                    run_state = core_sweep.unstack(state, r)
-                    if loop.last_ckpt < int(run_state.generation):
-                        loop.save(run_state, force=True)
-                gen = max(int(g) for g in jax.device_get(state.generation))
+                    if loop.last_ckpt < int(states[r].generation):
+                        loop.save(states[r], force=True)
+                gen = max(int(x.generation) for x in states)
                 raise SweepInterrupted([s.out for s in setups], gen, total, caught[0])
+            n_live = int(batch.live.sum())
+            if 0 < n_live < len(batch.runs) and n_live <= compact * len(batch.runs):
+                runs = [batch.runs[b] for b in batch.live.nonzero()[0]]
+                batch = _Batch(setups, runs, states, [True] * n_live, batch.mx)
+                for r in runs:
+                    starts[r].meta["compile_s"] = round(
+                        starts[r].meta.get("compile_s", 0.0) + batch.compile_s, 2
+                    )
+                reporter(
+                    f"{n_live} runs still evolving: the batch re-formed of them, compiled in {batch.compile_s:.1f} s"
+                )
     for st, loop in zip(starts, loops, strict=True):
         st.meta["check_s"] = round(st.meta.get("check_s", 0.0) + loop.check_s, 2)
-    return state, [loop.history for loop in loops], time.perf_counter() - t_run
+    return states, [loop.history for loop in loops], time.perf_counter() - t_run

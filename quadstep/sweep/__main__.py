@@ -21,7 +21,7 @@ from quadstep import _cli, devices
 from quadstep.errors import Interrupted, QuadstepError, RunError
 
 FLAGS = {"outs": "--out", "seeds": "--seeds", "resume": "--resume", "overwrite": "--overwrite",
-         "checkpoint_every": "--checkpoint-every", "cache_dir": "--cache-dir"}  # fmt: skip
+         "checkpoint_every": "--checkpoint-every", "cache_dir": "--cache-dir", "compact": "--compact"}  # fmt: skip
 """sweep()'s arguments as this command's flags (for its error messages)."""
 
 
@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the runs in --out (their own config)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
                    help="a checkpoint every K generations (default: every block)")  # fmt: skip
+    p.add_argument("--compact", type=float, default=0.5, metavar="F",
+                   help="re-form the batch of the runs still evolving once they are at most F of it, "
+                        "stopped runs then cost nothing (0: never, one compiled program; default 0.5)")  # fmt: skip
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--no-video", action="store_true", help="skip each run's best.mp4")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
@@ -101,7 +104,7 @@ def _main(argv: list[str] | None) -> int:
                 cfgs, seeds, outs, resume=args.resume, overwrite=args.overwrite,
                 checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,
                 log=report, argv=["python", "-m", "quadstep.sweep", *(sys.argv[1:] if argv is None else argv)],
-                started=started,
+                started=started, compact=args.compact,
             )  # fmt: skip
             report(f"wrote {len(outs)} runs in {args.out}")
     except Interrupted as e:
