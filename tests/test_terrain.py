@@ -84,11 +84,18 @@ def test_the_slope_rises_at_its_angle_then_the_step():
         ({"rollout.random_terrain": True, "rollout.step_x_noise": 0.4}, "makes no world"),
         ({"rollout.random_terrain": True, "rollout.height_min": 0.0}, "0 < height_min"),
         ({"ann.inputs": "pitch,sonar"}, "unknown input 'sonar'"),
+        ({"world.servo_force": -1.0}, "servo_force=-1.0: give a torque limit"),
     ],
 )
 def test_impossible_terrain_is_a_clear_error(updates, msg):
     with pytest.raises(ConfigError, match=msg):
         config.validate(_cfg(updates))
+
+
+def test_the_servos_torque_limit_is_the_mjcfs_unless_set():
+    assert (world_mod.load(world_mod.WorldConfig()).model.actuator_forcerange == [-5.0, 5.0]).all()
+    strong = world_mod.load(world_mod.WorldConfig(servo_force=10.0)).model
+    assert (strong.actuator_forcerange == [-10.0, 10.0]).all() and strong.actuator_forcelimited.all()
 
 
 def test_a_step_above_the_hips_is_built_with_a_warning():

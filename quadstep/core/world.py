@@ -60,6 +60,8 @@ class WorldConfig:
       stair_run: with "stairs", each stair's depth but the top's (m).
       slope_deg, slope_length: with "slope", the ramp's angle (deg) and the length of
         ground it covers before the step (m).
+      servo_force: every servo's torque limit (+-N m); 0 keeps the MJCF's (+-5 N m): a
+        what-if of stronger or weaker motors (the terrain study's torque case).
     """
 
     mjcf: str = ""
@@ -81,6 +83,7 @@ class WorldConfig:
     stair_run: float = 0.3
     slope_deg: float = 10.0
     slope_length: float = 0.5
+    servo_force: float = 0.0
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
@@ -208,6 +211,10 @@ def check(cfg: WorldConfig) -> None:
             f"world.step_height_ratio={cfg.step_height_ratio} must be > 0 "
             "(the step's height as a fraction of leg B; the paper uses 0.25)."
         )
+    if not cfg.servo_force >= 0:
+        raise WorldError(
+            f"world.servo_force={cfg.servo_force}: give a torque limit in N m, or 0 for the MJCF's"
+        )
     if cfg.terrain not in terrain_mod.KINDS:
         raise WorldError(f"world.terrain={cfg.terrain!r}: choose one of {', '.join(terrain_mod.KINDS)}")
     if cfg.terrain == "stairs" and not (cfg.stairs >= 1 and cfg.stair_run >= MIN_SIZE):
@@ -332,6 +339,9 @@ def load(cfg: WorldConfig | None = None) -> World:
     spec.option.solver = solvers[cfg.solver]
     if cfg.max_contacts:
         spec.add_numeric(name="max_contact_points", data=[float(cfg.max_contacts)])
+    if cfg.servo_force:
+        for a in spec.actuators:
+            a.forcerange = [-cfg.servo_force, cfg.servo_force]
     if not cfg.joint_limits:
         for j in spec.joints:
             if j.type == mujoco.mjtJoint.mjJNT_HINGE:

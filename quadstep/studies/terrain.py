@@ -43,6 +43,7 @@ DRAWN = {
     "ga.generations": 180,  # twice the default budget: a generalist learns every height
 }  # fmt: skip
 SENSING = "pitch,contacts,ground_ahead"
+STRONG = {"world.servo_force": 10.0}  # is torque the limit? the same motors, twice the torque
 
 HEIGHTS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 """Step heights (x leg B) every champion is judged on."""
@@ -72,6 +73,8 @@ CASES = (
     Case("slope10", "a 10 deg slope over 0.5 m, then the step of 1/4 leg B", SLOPE),
     Case("generalist", "steps of 0.1-0.45 leg B at 0.45-0.75 m, drawn per episode", DRAWN),
     Case("generalist_sensing", "the generalist with torso pitch, foot contacts, ground ahead", {**DRAWN, "ann.inputs": SENSING}),
+    Case("h0.35_servo10", "a step of 0.35 leg B, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.35, **STRONG}),
+    Case("h0.50_servo10", "leg B / 2, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.5, **STRONG}),
 )  # fmt: skip
 
 
@@ -219,7 +222,7 @@ def judge_all(out: Path, cases: list[Case], seeds: list[int], log=print) -> dict
 
     path = out / "judged.json"
     judged = json.loads(path.read_text()) if path.is_file() else {}
-    judges: dict[tuple[str, str], Judge] = {}
+    judges: dict[tuple[str, str, float], Judge] = {}
     for c in cases:
         for seed in seeds:
             key = f"{c.name}/seed{seed}"
@@ -227,8 +230,8 @@ def judge_all(out: Path, cases: list[Case], seeds: list[int], log=print) -> dict
             if key in judged or not (d / "outcome.json").is_file():
                 continue
             run = load(d)
-            which = (run.cfg.world.terrain, run.cfg.ann.inputs)
-            if which not in judges:  # one compiled judge per kind and network
+            which = (run.cfg.world.terrain, run.cfg.ann.inputs, run.cfg.world.servo_force)
+            if which not in judges:  # one compiled judge per kind, network and servo
                 judges[which] = Judge(run.cfg, len(HEIGHTS) * run.cfg.success.heldout_starts)
             judged[key] = {
                 "outcome": json.loads((d / "outcome.json").read_text()),
