@@ -9,12 +9,12 @@ computes what ``train`` with run r's config and seed computes:
 
   block(mx, state (R, ...), keys (R,), params (R, ...), live (R,), n_total) -> (state, metrics (T, R, ...))
 
-``live`` freezes a run (a run that stopped at success keeps its state; its episodes
-are still computed, being part of the one batch, and thrown away, until
-``quadstep.runs.sweeping`` re-forms the batch of the live runs); a block in which no run
-is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
-its shard_map); the native engine runs all R x P x K episodes as one ``mujoco.batch``
-(``native_evaluate``), each run's genomes from that run's starts.
+``live`` freezes a run (a run that stopped at success keeps its state); a block in which
+no run is live is skipped.  Episodes: MJX nests the vmap over its own P x K batch (and
+its shard_map), and computes a frozen run's episodes too, being one batch, until
+``quadstep.runs.sweeping`` re-forms the batch of the live runs; the native engine runs
+each live run's P x K episodes in turn, inside one callback, in one run's
+``mujoco.batch`` (``native_evaluate``), and skips the frozen runs'.
 
 Bit for bit (``tests/test_sweep.py``):
 - native engine, runs of one config (a seeds sweep): every run is, bit for bit, the run
@@ -36,6 +36,7 @@ Bit for bit (``tests/test_sweep.py``):
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, Any
 
 import jax
@@ -97,8 +98,11 @@ class SweepEvolver:
             from quadstep.core import native_rollout
 
             cfg = first.cfg
+            # one run's batch, run R times a generation: a batch of R x P x K episodes ran
+            # at 161k env-steps/s against 200-213k for 512 (measured, 2 cores: its states
+            # leave the caches), and each run's episodes are then its own run's batch
             self.native = native_rollout.NativeRollout(
-                first.world, cfg, self.runs * cfg.ga.population, cfg.rollout.n_starts
+                first.world, cfg, cfg.ga.population, cfg.rollout.n_starts
             )
             self.evaluate = native_evaluate(self.native, self.runs)
         else:
@@ -116,24 +120,27 @@ class SweepEvolver:
     def _block(self, mx, es: evolve.EvolveState, keys, params, live, n_total):
         first = self.evolvers[0]
 
-        def one_run(mx, keys, params, es):
+        def one_run(mx, keys, params, es, go):
+            # natively a frozen run's episodes are skipped (its generation is thrown away);
+            # MJX computes them, being one batch
+            evaluate = self.evaluate if self.native is None else functools.partial(self.evaluate, go=go)
             # runs that share their params get them as the constants a single run compiles in:
             # XLA simplifies ``mutation_std * normal`` with a constant std differently (in the
             # last bit) from one with a std that is an argument
-            return first._generation(mx, es, keys, first.params if self.shared else params, self.evaluate)
+            return first._generation(mx, es, keys, first.params if self.shared else params, evaluate)
 
-        generation = jax.jit(jax.vmap(one_run, in_axes=(None, 0, 0, 0)))
+        generation = jax.jit(jax.vmap(one_run, in_axes=(None, 0, 0, 0, 0)))
 
         def one(es, _):
             go = live & (es.generation < n_total)  # (R,)
 
             def step(es):
-                new, m = generation(mx, keys, params, es)
+                new, m = generation(mx, keys, params, es, go)
                 keep = lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
                 return jax.tree.map(keep, new, es), m
 
             def skip(es):
-                _, m = jax.eval_shape(generation, mx, keys, params, es)
+                _, m = jax.eval_shape(generation, mx, keys, params, es, go)
                 return es, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), m)
 
             return jax.lax.cond(go.any(), step, skip, es)
@@ -145,40 +152,43 @@ class SweepEvolver:
 
 
 def native_evaluate(engine: NativeRollout, runs: int) -> Any:
-    """``evaluate(mx, genomes (P, G), starts (K, ...)) -> Summary (P, K)`` for one run, to be
+    """``evaluate(mx, genomes (P, G), starts (K, ...), go) -> Summary (P, K)`` for one run, to be
     vmapped over ``runs`` runs: one ``jax.pure_callback`` (vmap_method "broadcast_all") that
-    runs every run's P x K episodes in ``engine``'s batch (R x P genomes, each from its own
-    run's starts).  Each simulation and each controller row is the one a single run's
-    batch computes (the rows are independent), so the summaries are a single run's."""
+    runs each run's P x K episodes in turn in ``engine``'s batch of one run (P genomes, each
+    from its run's starts): the very batch a single run computes, so the summaries are a
+    single run's.  A run whose ``go`` is False (frozen) runs no episode (its summary: zeros)."""
     world, cfg = engine.world, engine.cfg
     p, k = cfg.ga.population, cfg.rollout.n_starts
-    if engine.p != runs * p or engine.k != k:
-        raise ValueError(
-            f"the sweep's batch runs ({engine.p}, {engine.k}) episodes; {runs} runs need ({runs * p}, {k})"
-        )
+    if engine.p != p or engine.k != k:
+        raise ValueError(f"the sweep's batch runs ({engine.p}, {engine.k}) episodes; a run needs ({p}, {k})")
 
-    def host(genomes, qpos, x, v, *drawn) -> rollout.Summary:
-        # (R, P, G) genomes; each start field (R, K, ...), given to every genome of its run
-        own = lambda a: np.broadcast_to(a[:, None], (runs, p, *a.shape[1:])).reshape(runs * p, *a.shape[1:])  # noqa: E731
-        start = rollout.Start(
-            qpos=own(np.asarray(qpos)),
-            cpg=cpg.CPGState(own(np.asarray(x)), own(np.asarray(v))),
-            terrain=terrain.TerrainParams(*(own(np.asarray(a)) for a in drawn)) if drawn else None,
-        )
-        summary = engine.run(np.asarray(genomes).reshape(runs * p, -1), start)
+    def host(go, genomes, qpos, x, v, *drawn) -> rollout.Summary:
+        # go (R,); (R, P, G) genomes; each start field (R, K, ...): run r's batch is its own run's
+        summaries = []
+        for r in range(runs):
+            if not go[r]:  # frozen: its generation is thrown away
+                summaries.append(tuple(np.zeros(s.shape, s.dtype) for s in shapes))
+                continue
+            start = rollout.Start(
+                qpos=np.asarray(qpos[r]),
+                cpg=cpg.CPGState(np.asarray(x[r]), np.asarray(v[r])),
+                terrain=terrain.TerrainParams(*(np.asarray(a[r]) for a in drawn)) if drawn else None,
+            )
+            summaries.append(engine.run(np.asarray(genomes[r]), start))
         return rollout.Summary(
-            *(np.asarray(a, s.dtype).reshape(runs, *s.shape) for a, s in zip(summary, shapes, strict=True))
+            *(np.stack([np.asarray(x[i], s.dtype) for x in summaries]) for i, s in enumerate(shapes))
         )
 
     one = rollout.EpisodeRules(world, cfg)  # one episode's summary, in JAX: its shapes and dtypes
     per_episode = jax.eval_shape(lambda: one.summary(one.init(np.float32)))
     shapes = rollout.Summary(*(jax.ShapeDtypeStruct((p, k, *s.shape), s.dtype) for s in per_episode))
 
-    def evaluate(mx, genomes, starts: rollout.Start) -> rollout.Summary:
+    def evaluate(mx, genomes, starts: rollout.Start, go=True) -> rollout.Summary:
         drawn = () if starts.terrain is None else tuple(starts.terrain)
         return jax.pure_callback(
             host,
             shapes,
+            jnp.asarray(go),
             genomes,
             starts.qpos,
             starts.cpg.x,

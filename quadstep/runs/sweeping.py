@@ -13,12 +13,12 @@ alone, ``sweep(resume=True)`` continues them all.
 What differs from R runs made one by one: the wall-clock columns (the block's seconds
 are every run's: wall_s is the sweep's seconds per generation, env_steps_per_s a run's
 steps over them) and run.json's timings and its "sweep" record.  A run that stopped at
-success is frozen (its state no longer changes) while the others go on; its episodes are
-still computed, being part of the one batch, until at most ``compact`` (a half by default)
-of the batch's runs still evolve: the batch is then re-formed of those alone (one more
-compile, of fewer runs; natively each run still computes, bit for bit, what it computes
-alone).  On a CPU, where every episode costs, that saves most of the frozen runs' time; on a
-GPU that a sweep does not saturate, ``compact=0`` keeps the one compiled program.
+success is frozen (its state no longer changes) while the others go on.  The native engine
+skips its episodes; MJX computes them, being part of the one batch, until at most
+``compact`` (a half by default) of the batch's runs still evolve: the batch is then
+re-formed of those alone (one more compile, of fewer runs; natively each run still
+computes, bit for bit, what it computes alone).  On a GPU that a sweep does not saturate,
+``compact=0`` keeps the one compiled program.
 """
 
 from __future__ import annotations
