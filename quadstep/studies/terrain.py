@@ -75,6 +75,8 @@ CASES = (
     Case("generalist_sensing", "the generalist with torso pitch, foot contacts, ground ahead", {**DRAWN, "ann.inputs": SENSING}),
     Case("h0.35_servo10", "a step of 0.35 leg B, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.35, **STRONG}),
     Case("h0.50_servo10", "leg B / 2, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.5, **STRONG}),
+    Case("stairs3_servo10", "the three stairs, servos of +-10 N m", {**STAIRS, **STRONG}),
+    Case("slope10_servo10", "the slope then the step, servos of +-10 N m", {**SLOPE, **STRONG}),
 )  # fmt: skip
 
 
