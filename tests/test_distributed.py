@@ -181,6 +181,9 @@ def test_a_coordinator_that_cannot_serve_or_answer_is_one_line_not_an_abort(cach
     assert p.returncode != 0 and "no coordinator answered" in p.stderr and "Check failure" not in p.stderr
 
 
+# slow (about 50 s: two fresh MJX compiles): the default suite keeps the layout covered by the
+# native two-process test above and MJX's multi-device sharding by tests/test_sharding.py
+@pytest.mark.slow
 def test_two_mjx_processes_compute_the_generations_of_one_process_with_two_devices(
     tiny_evolver, cache_dir, tmp_path
 ):
