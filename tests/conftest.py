@@ -16,8 +16,14 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
-    """A persistent compilation cache shared by the CLI subprocesses of this session."""
-    d = os.environ.get("QUADSTEP_CACHE_DIR") or str(tmp_path_factory.mktemp("jax-cache"))
+    """A persistent compilation cache shared by the CLI subprocesses of this session (and by
+    every pytest-xdist worker of it: their base temporary directories share a parent)."""
+    d = os.environ.get("QUADSTEP_CACHE_DIR")
+    if not d:
+        base = tmp_path_factory.getbasetemp()
+        shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+        (shared / "jax-cache").mkdir(exist_ok=True)
+        d = str(shared / "jax-cache")
     os.environ["QUADSTEP_CACHE_DIR"] = d
     return d
 
