@@ -81,6 +81,34 @@ def test_elitist_ga_keeps_its_elites_unchanged():
     assert not np.allclose(new[3:], pop[3:])
 
 
+def test_averaging_ga_ranks_its_elites_by_the_mean_of_their_scores():
+    """Each generation tells new scores; an elite carried from earlier generations is ranked
+    by the mean of all of them, a child by its one score: a good genome with one bad draw
+    stays an elite where ElitistGA drops it for a child with one lucky one."""
+    p = evolve.ElitistGA(6, jnp.zeros(2), num_elites=2, tournament_size=2).default_params
+    pop = jnp.arange(12.0).reshape(6, 2)
+    gen0 = jnp.array([-10.0, -9, -1, -1, -1, -1])  # minimised: rows 0 and 1 are the best
+    gen1 = jnp.array([-4.0, -9, -1, -5, -1, -1])  # row 0 draws badly, child row 3 is lucky
+    elites = {}
+    for cls in (evolve.ElitistGA, evolve.AveragingGA):
+        s = cls(6, jnp.zeros(2), num_elites=2, tournament_size=2)
+        state = s.init(jax.random.key(0), pop, jnp.full(6, jnp.inf), p)
+        state = s.tell(jax.random.key(1), pop, gen0, state, p)[0]  # generation 0: the sample
+        first, state = s.ask(jax.random.key(2), state, p)
+        np.testing.assert_array_equal(first[:2], pop[:2])
+        state = s.tell(jax.random.key(3), first, gen1, state, p)[0]
+        asked, state = s.ask(jax.random.key(4), state, p)
+        elites[cls] = first, asked[:2]
+    first, kept = elites[evolve.ElitistGA]
+    np.testing.assert_array_equal(kept, first[jnp.array([1, 3])])
+    first, kept = elites[evolve.AveragingGA]
+    np.testing.assert_array_equal(kept, first[jnp.array([1, 0])])  # means -9 and -7
+    np.testing.assert_array_equal(state.evaluations, [2, 2, 0, 0, 0, 0])  # carried: the elites'
+    state = s.tell(jax.random.key(5), asked, jnp.array([-1.0, -10, -1, -1, -1, -1]), state, p)[0]
+    np.testing.assert_allclose(state.fitness, [-19 / 3, -8, -1, -1, -1, -1], rtol=1e-6)
+    np.testing.assert_array_equal(state.evaluations, [3, 3, 1, 1, 1, 1])
+
+
 def test_unknown_strategy_suggests_the_nearest():
     with pytest.raises(ValueError, match="Did you mean 'elitist_ga'"):
         evolve.make_strategy(evolve.GAConfig(strategy="elitist-ga"), 400)

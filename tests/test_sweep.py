@@ -242,3 +242,25 @@ def test_a_run_that_stops_at_success_waits_frozen_while_the_others_go_on(
     for k in final:
         if k.startswith("state."):
             assert np.array_equal(final[k], at_stop[k], equal_nan=True), k
+
+
+@pytest.mark.parametrize("engine", ["mjx", "native"])
+def test_the_memory_check_counts_the_batch_the_engine_runs_at_once(engine, cfg, tiny_world, monkeypatch):
+    """On a machine that holds one run's generation and no more, a sweep of three is refused
+    for MJX (one batch of 3 x the population) and let through natively (each run's batch in
+    turn, each checked by its own setup)."""
+    from types import SimpleNamespace
+
+    from quadstep.runs import sweeping
+
+    def one_run_fits(c, world, eng):
+        if c.ga.population > cfg.ga.population:
+            raise RunError(f"ga.population={c.ga.population}: too big")
+
+    monkeypatch.setattr(training, "_check_memory", one_run_fits)
+    setups = [SimpleNamespace(cfg=cfg, world=tiny_world, evolver=SimpleNamespace(engine=engine))] * 3
+    if engine == "native":
+        sweeping._check_memory(setups)
+    else:
+        with pytest.raises(RunError, match="a sweep of 3 runs is one batch of 3 x the population"):
+            sweeping._check_memory(setups)

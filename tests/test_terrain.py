@@ -300,3 +300,22 @@ def test_the_study_finds_where_failures_fail_and_the_highest_climb():
         "stairs3/seed0": {"heights": rows([1] * 11)},  # its heights are stairs' rises
     }
     assert study.highest_climb(judged) == ("h0.50/seed0", 0.45)
+
+
+def test_runs_share_a_terrain_judge_only_where_it_compiles_the_same():
+    """The study's judge is keyed on what it compiles: runs that differ in the step's height
+    or face (every episode brings its own) share one; another servo, network input, goal or
+    episode length gets its own."""
+    from quadstep.studies import terrain as study
+
+    base = study.judge_key(_cfg())
+    assert study.judge_key(_cfg({"world.step_height_ratio": 0.5, "world.step_x": 0.8})) == base
+    assert study.judge_key(_cfg({"rollout.random_terrain": True})) == base  # a generalist: drawn starts
+    for other in (
+        study.STRONG,
+        {"ann.inputs": study.SENSING},
+        STAIRS,
+        {"rollout.episode_seconds": 10.0},
+    ):
+        assert study.judge_key(_cfg(other)) != base, other
+    assert len({base, study.judge_key(_cfg(STAIRS))}) == 2  # hashable: a dict's key

@@ -13,11 +13,13 @@ SimpleGA keeps no elites and mutates with std 1.0, which made no progress here):
 the best ``elites`` genomes pass unchanged into the next generation and are
 scored again from its new starts, so a genome survives only by being good from
 many starts; the rest are children of tournament-selected parents, uniform
-crossover and Gaussian mutation on every gene.
+crossover and Gaussian mutation on every gene.  ``AveragingGA`` ranks the elites
+by the mean of all their scores instead of the newest.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -51,8 +53,8 @@ class GAConfig:
     strategy: one of ``STRATEGIES``.
     population: genomes per generation.
     generations: generations of a run (generation 0 is the prior sample).
-    elites: genomes kept unchanged each generation (elitist_ga).
-    tournament: tournament size for parent selection (elitist_ga).
+    elites: genomes kept unchanged each generation (elitist_ga, averaging_ga).
+    tournament: tournament size for parent selection (elitist_ga, averaging_ga).
     crossover_rate: chance that a gene comes from the second parent.
     mutation_std: std of the Gaussian mutation (GAs) or of the search
       distribution at the start (ES; open_es keeps it), in genome units.
@@ -153,8 +155,52 @@ class ElitistGA(PopulationBasedAlgorithm):
         return state.replace(population=population, fitness=fitness)
 
 
+@struct.dataclass
+class AveragingState(ElitistState):
+    evaluations: jax.Array  # (P,) int32: how many generations scored each genome; fitness is their mean
+
+
+class AveragingGA(ElitistGA):
+    """``ElitistGA`` whose elites are ranked by the mean of every score they have had.
+
+    Each generation scores every genome from that generation's new starts, and a carried
+    elite's fitness becomes the mean of its scores so far (explicit averaging for a noisy
+    fitness).  ElitistGA ranks an elite by its newest score alone: a gait that succeeds
+    from 90 % of starts misses one of 4 starts about a third of the time, scores then with
+    the crowd of non-walkers and can drop out of the elites for good, while a lucky
+    non-walker stays on.  The mean keeps the first and drops the second."""
+
+    def _init(self, key, params) -> AveragingState:
+        base = super()._init(key, params)
+        fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+        return AveragingState(**fields, evaluations=jnp.zeros(self.population_size, jnp.int32))
+
+    def _ask(self, key, state: AveragingState, params: ElitistParams):
+        population, _ = super()._ask(key, state, params)
+        # the same elites as ElitistGA's (its first rows, in this order): their running mean goes on
+        order = jnp.argsort(state.fitness)[: self._num_elites]
+        n_child = self.population_size - self._num_elites
+        carried = state.replace(
+            fitness=jnp.concatenate([state.fitness[order], jnp.zeros(n_child, state.fitness.dtype)]),
+            evaluations=jnp.concatenate([state.evaluations[order], jnp.zeros(n_child, jnp.int32)]),
+        )
+        return population, carried
+
+    def _tell(self, key, population, fitness, state: AveragingState, params) -> AveragingState:
+        n = state.evaluations + 1
+        # a child (n = 1) takes its score (its carried fitness may be init's inf)
+        mean = jnp.where(n == 1, fitness, state.fitness + (fitness - state.fitness) / n)
+        return state.replace(population=population, fitness=mean, evaluations=n)
+
+
 def _elitist(cfg: GAConfig, solution):
     s = ElitistGA(cfg.population, solution, cfg.elites, cfg.tournament)
+    p = s.default_params.replace(crossover_rate=cfg.crossover_rate, mutation_std=cfg.mutation_std)
+    return s, p
+
+
+def _averaging(cfg: GAConfig, solution):
+    s = AveragingGA(cfg.population, solution, cfg.elites, cfg.tournament)
     p = s.default_params.replace(crossover_rate=cfg.crossover_rate, mutation_std=cfg.mutation_std)
     return s, p
 
@@ -195,6 +241,7 @@ def _evosax(name: str):
 
 STRATEGIES = {
     "elitist_ga": _elitist,
+    "averaging_ga": _averaging,
     "simple_ga": _simple_ga,
     "gesmr_ga": _evosax("GESMR_GA"),
     "samr_ga": _evosax("SAMR_GA"),
@@ -205,7 +252,7 @@ STRATEGIES = {
     "snes": _evosax("SNES"),
     "pgpe": _pgpe,
 }
-"""Strategy names for ``ga.strategy``; all but elitist_ga are evosax's own."""
+"""Strategy names for ``ga.strategy``; all but elitist_ga and averaging_ga are evosax's own."""
 
 
 def make_strategy(cfg: GAConfig, n_genes: int) -> tuple[Any, Any]:

@@ -162,11 +162,13 @@ def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
 
 
 def _check_memory(setups: list) -> None:
-    """RunError if the sweep's R x P x K episodes would not fit (``training._check_memory``)."""
+    """RunError if the sweep's batch would not fit (``training._check_memory``): MJX runs the
+    R x P x K episodes as one batch; the native engine runs each run's P x K in turn, which
+    each run's own setup has checked."""
     from quadstep.core import config as config_mod
 
     s, r = setups[0], len(setups)
-    if r == 1:
+    if r == 1 or s.evolver.engine == "native":
         return
     try:
         training._check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),

@@ -83,6 +83,11 @@ ARMS = (
         {"rollout.n_starts": 1},
     ),
     Arm(
+        "averaging",
+        "the default whose elites are ranked by the mean of all their scores (ga.strategy=averaging_ga)",
+        {"ga.strategy": "averaging_ga"},
+    ),
+    Arm(
         "worst_of_8",
         "the default scored from the worst of 8 starts, 64 genomes (the same episodes a generation)",
         {"rollout.n_starts": 8, "ga.population": 64},

@@ -172,6 +172,16 @@ def limits(world, summary, traj, ok: np.ndarray) -> dict[str, float | None]:
     }
 
 
+def judge_key(cfg: Config) -> tuple:
+    """What a ``Judge`` is compiled from: the config's world (its step's height and face
+    cleared: every episode brings its own terrain), network, oscillators, fitness and episode
+    length.  Runs with equal keys share one judge."""
+    import dataclasses
+
+    world = dataclasses.replace(cfg.world, step_height_ratio=0.0, step_x=0.0)
+    return world, cfg.ann, cfg.cpg, cfg.fitness, cfg.rollout.episode_seconds
+
+
 def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
     """A champion on every height of ``HEIGHTS`` in both engines, with the failures' limits;
     for a generalist also on held-out drawn terrains inside and outside its range."""
@@ -224,7 +234,7 @@ def judge_all(out: Path, cases: list[Case], seeds: list[int], log=print) -> dict
 
     path = out / "judged.json"
     judged = json.loads(path.read_text()) if path.is_file() else {}
-    judges: dict[tuple[str, str, float], Judge] = {}
+    judges: dict[tuple, Judge] = {}
     for c in cases:
         for seed in seeds:
             key = f"{c.name}/seed{seed}"
@@ -232,8 +242,8 @@ def judge_all(out: Path, cases: list[Case], seeds: list[int], log=print) -> dict
             if key in judged or not (d / "outcome.json").is_file():
                 continue
             run = load(d)
-            which = (run.cfg.world.terrain, run.cfg.ann.inputs, run.cfg.world.servo_force)
-            if which not in judges:  # one compiled judge per kind, network and servo
+            which = judge_key(run.cfg)
+            if which not in judges:
                 judges[which] = Judge(run.cfg, len(HEIGHTS) * run.cfg.success.heldout_starts)
             judged[key] = {
                 "outcome": json.loads((d / "outcome.json").read_text()),
