@@ -7,7 +7,7 @@ genomes: the early one).  Each call alternates freeze off / on, ``--repeats`` ti
 the median seconds of each, their ratio, the share of episode-steps simulated, and whether
 the two summaries are identical (they must be, bit for bit).
 
-    python experiments/native_freeze.py runs/strategies_875/default/seed8
+    python experiments/native_freeze.py runs/strategies_875/elitist/seed8
 """
 
 from __future__ import annotations

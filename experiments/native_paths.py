@@ -6,7 +6,7 @@ Prints the first controls' difference on the same sensors, whether the two reset
 same state, the largest state difference over the episodes at chosen steps, the step at
 which each episode's state first differs by more than 1 mm, and the outcomes that differ.
 
-    python experiments/native_paths.py runs/strategies_875/default/seed9
+    python experiments/native_paths.py runs/strategies_875/elitist/seed9
 """
 
 from __future__ import annotations

@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strategy",
         default=None,
-        help=f"ga.strategy: elitist_ga, simple_ga, gesmr_ga, cma_es, ... (default {d.ga.strategy})",
+        help=f"ga.strategy: averaging_ga, elitist_ga, simple_ga, cma_es, ... (default {d.ga.strategy})",
     )
     p.add_argument(
         "--engine",

@@ -27,6 +27,10 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
             per_gen = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
             assert st.BUDGET - per_gen < cfg.ga.generations * per_gen <= st.BUDGET
     assert st.arm_config(st.arm("default")).ga.generations == config.default_config().ga.generations
+    assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"
+    # the ablations are of the GA they ran with, the default before 17 December
+    for name in ("elitist", "no_elites", "mean_of_4", "one_start", "worst_of_8"):
+        assert st.arm_config(st.arm(name)).ga.strategy == "elitist_ga", name
     plain = st.arm_config(st.arm("paper_plain"))
     assert plain.ga.strategy == "simple_ga" and plain.rollout.n_starts == 1 and plain.ga.generations == 360
     with pytest.raises(RunError, match="unknown arm 'cmaes'.*cma_es"):

@@ -26,7 +26,7 @@ from typing import Any
 
 from quadstep.core.ann import ANNConfig
 from quadstep.core.cpg import CPGConfig
-from quadstep.core.evolve import GAConfig
+from quadstep.core.evolve import GAS, GAConfig
 from quadstep.core.fitness import FitnessConfig
 from quadstep.core.rollout import RolloutConfig
 from quadstep.core.success import SuccessConfig
@@ -350,7 +350,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"ga.generations={ga.generations} must be >= 1")
     if ga.generations_per_call < 1:
         raise ConfigError(f"ga.generations_per_call={ga.generations_per_call} must be >= 1")
-    if ga.strategy in ("elitist_ga", "averaging_ga") and not 0 <= ga.elites < ga.population:
+    if ga.strategy in GAS and not 0 <= ga.elites < ga.population:
         raise ConfigError(f"ga.elites={ga.elites} must be in [0, ga.population={ga.population})")
     if ga.tournament < 1:
         raise ConfigError(f"ga.tournament={ga.tournament} must be >= 1")

@@ -7,14 +7,13 @@ the run's seed: generation g uses ``fold_in(train_key, g)`` split into named
 subkeys (ask, starts, tell), so any generation can be re-run on its own, and a
 run resumed at generation g continues exactly as it would have.
 
-evosax minimises, so strategies are told -E.  The default strategy is
-``ElitistGA``, written against evosax's population-based interface (evosax's
-SimpleGA keeps no elites and mutates with std 1.0, which made no progress here):
-the best ``elites`` genomes pass unchanged into the next generation and are
-scored again from its new starts, so a genome survives only by being good from
-many starts; the rest are children of tournament-selected parents, uniform
-crossover and Gaussian mutation on every gene.  ``AveragingGA`` ranks the elites
-by the mean of all their scores instead of the newest.
+evosax minimises, so strategies are told -E.  Our GAs are written against evosax's
+population-based interface (evosax's SimpleGA keeps no elites and mutates with std 1.0,
+which made no progress here): ``ElitistGA`` passes the best ``elites`` genomes unchanged
+into the next generation, where they are scored again from its new starts; the rest are
+children of tournament-selected parents, uniform crossover and Gaussian mutation on every
+gene.  ``AveragingGA``, the default, ranks a carried elite by the mean of all its scores
+instead of its newest, so a good gait survives one unlucky set of starts.
 """
 
 from __future__ import annotations
@@ -53,8 +52,8 @@ class GAConfig:
     strategy: one of ``STRATEGIES``.
     population: genomes per generation.
     generations: generations of a run (generation 0 is the prior sample).
-    elites: genomes kept unchanged each generation (elitist_ga, averaging_ga).
-    tournament: tournament size for parent selection (elitist_ga, averaging_ga).
+    elites: genomes kept unchanged each generation (``GAS``).
+    tournament: tournament size for parent selection (``GAS``).
     crossover_rate: chance that a gene comes from the second parent.
     mutation_std: std of the Gaussian mutation (GAs) or of the search
       distribution at the start (ES; open_es keeps it), in genome units.
@@ -83,7 +82,7 @@ class GAConfig:
       confirmation).
     """
 
-    strategy: str = "elitist_ga"
+    strategy: str = "averaging_ga"
     population: int = 128
     generations: int = 90
     elites: int = 8
@@ -252,7 +251,11 @@ STRATEGIES = {
     "snes": _evosax("SNES"),
     "pgpe": _pgpe,
 }
-"""Strategy names for ``ga.strategy``; all but elitist_ga and averaging_ga are evosax's own."""
+"""Strategy names for ``ga.strategy``; all but ``GAS`` are evosax's own."""
+
+GAS = ("elitist_ga", "averaging_ga")
+"""Our GAs: ``elites`` and ``tournament`` apply, and the mutation std and crossover rate are
+strategy params (a sweep may vary them per run)."""
 
 
 def make_strategy(cfg: GAConfig, n_genes: int) -> tuple[Any, Any]:
@@ -348,7 +351,8 @@ def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndar
     generation (C,)).
     The last generation's genomes were scored from that generation's starts; an
     elite that survives many generations has been re-scored from new starts each
-    time, so its last score is no luckier than any other.
+    time, so its last score is no luckier than any other (with ``AveragingGA`` its
+    fitness here is the mean of those scores).
     """
     g = [np.asarray(state.best_genome)]
     f = [float(state.best_fitness)]

@@ -1,7 +1,7 @@
 """Many runs of one shape as one compiled program: R ``evolve.Evolver`` generations, vmapped.
 
 A sweep's runs differ only in their seeds and in values that keep every shape
-(``VMAPPED``: the elitist GA's mutation std and crossover rate); everything else of
+(``VMAPPED``: our GAs' mutation std and crossover rate); everything else of
 their configs is the same (``quadstep.runs.sweeping`` checks it).  The generation is
 ``Evolver._generation`` itself, vmapped over a leading run axis R with each run's own
 keys (``evolve.run_keys(seed)``), strategy params and state, so that run r of a sweep
@@ -49,8 +49,8 @@ if TYPE_CHECKING:
     from quadstep.core.native_rollout import NativeRollout
 
 VMAPPED = ("ga.mutation_std", "ga.crossover_rate")
-"""Config values a sweep's runs may differ in inside the compiled program: the elitist GA
-holds them in its strategy params (evosax's other strategies bake them into the strategy)."""
+"""Config values a sweep's runs may differ in inside the compiled program: our GAs
+(``evolve.GAS``) hold them in their strategy params (evosax's strategies bake them in)."""
 
 
 def stack(trees: list[Any]) -> Any:

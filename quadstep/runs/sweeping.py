@@ -73,7 +73,7 @@ def sweep(
 
     Args:
       cfgs: one config for every run, or R configs that differ only in
-        ``quadstep.core.sweep.VMAPPED`` values (and those only with ga.strategy elitist_ga).
+        ``quadstep.core.sweep.VMAPPED`` values (and those only with a ga.strategy of ``evolve.GAS``).
       seeds: R seeds.
       outs: R run directories, or one directory that gets ``seed<S>`` (``run<i>-seed<S>``
         where seeds repeat) inside it.
@@ -125,6 +125,7 @@ def sweep(
 def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
     """The R (config, seed, out) of a sweep, checked: ConfigError or RunError, nothing written."""
     from quadstep.core import config as config_mod
+    from quadstep.core import evolve
     from quadstep.core import sweep as core_sweep
 
     seeds = list(seeds)
@@ -152,11 +153,11 @@ def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
                 f"{', '.join(core_sweep.VMAPPED)}; make them separate sweeps"
             )
         varied = config_mod.diff(first, config_mod.to_dict(c))
-        if varied and cfgs[0].ga.strategy != "elitist_ga":
+        if varied and cfgs[0].ga.strategy not in evolve.GAS:
             raise ConfigError(
                 f"the sweep's run {i} differs from run 0 in {'; '.join(varied)}: with ga.strategy="
                 f"{cfgs[0].ga.strategy!r} these are baked into the strategy, so only the seeds may "
-                "differ (or use elitist_ga)"
+                f"differ (or use {' or '.join(evolve.GAS)})"
             )
     return cfgs, seeds, outs
 

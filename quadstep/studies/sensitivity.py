@@ -17,7 +17,7 @@ the native training engine.  The starts on which the replicates disagree are the
 chaotic ones; the range of the success counts is the verdict's floor.  ``paths`` gives
 one genome's per-start success in each code path (and MJX's float32 physics, if asked).
 
-    python experiments/sensitivity.py runs/strategies_875/default/seed*   # (see --help)
+    python experiments/sensitivity.py runs/strategies_875/elitist/seed*   # (see --help)
 """
 
 from __future__ import annotations

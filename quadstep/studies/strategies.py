@@ -64,33 +64,41 @@ class Arm:
 
 
 ARMS = (
-    Arm("default", "quadstep's default: elitist GA, 8 elites, worst of 4 starts, validation choice"),
+    Arm(
+        "default",
+        "quadstep's default: the averaging GA (elites ranked by the mean of all their scores), "
+        "8 elites, worst of 4 starts, validation choice",
+    ),
+    Arm(
+        "elitist",
+        "the default until 17 December 2026: the elitist GA, its elites ranked by their newest score",
+        {"ga.strategy": "elitist_ga"},
+    ),
     Arm(
         "paper_plain",
         "the paper's plain GA: evosax SimpleGA (no elites), 1 start, mean fitness",
         {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
         base="experiments/paper_plain.json",
     ),
-    Arm("no_elites", "ablation: the default without elites (ga.elites=0)", {"ga.elites": 0}),
+    Arm(
+        "no_elites",
+        "ablation: the elitist GA without elites (ga.elites=0)",
+        {"ga.strategy": "elitist_ga", "ga.elites": 0},
+    ),
     Arm(
         "mean_of_4",
-        "ablation: the default scored by the mean of its 4 starts, not the worst",
-        {"rollout.aggregate": "mean"},
+        "ablation: the elitist GA scored by the mean of its 4 starts, not the worst",
+        {"ga.strategy": "elitist_ga", "rollout.aggregate": "mean"},
     ),
     Arm(
         "one_start",
-        "ablation: the default scored from 1 start a generation (4 x the generations)",
-        {"rollout.n_starts": 1},
-    ),
-    Arm(
-        "averaging",
-        "the default whose elites are ranked by the mean of all their scores (ga.strategy=averaging_ga)",
-        {"ga.strategy": "averaging_ga"},
+        "ablation: the elitist GA scored from 1 start a generation (4 x the generations)",
+        {"ga.strategy": "elitist_ga", "rollout.n_starts": 1},
     ),
     Arm(
         "worst_of_8",
-        "the default scored from the worst of 8 starts, 64 genomes (the same episodes a generation)",
-        {"rollout.n_starts": 8, "ga.population": 64},
+        "the elitist GA scored from the worst of 8 starts, 64 genomes (the same episodes a generation)",
+        {"ga.strategy": "elitist_ga", "rollout.n_starts": 8, "ga.population": 64},
     ),
     Arm(
         "cma_es",

@@ -1,7 +1,7 @@
 """``quadstep.sweep``: many training runs as one compiled program.
 
 ``sweep(cfgs, seeds, outs)`` trains R runs that differ in their seeds (and, with the
-elitist GA, in ``ga.mutation_std`` and ``ga.crossover_rate``) as one vmapped program
+default GA or the elitist GA, in ``ga.mutation_std`` and ``ga.crossover_rate``) as one vmapped program
 (runs x population x starts), each with its own run directory, the one ``quadstep.train``
 would write for it; ``resume=True`` continues them all.  The command line is
 ``python -m quadstep.sweep`` (``quadstep/sweep/__main__.py``).  What is shared and what is

@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--vary", metavar="KEY=V1,V2,...", default=None,
-        help="a run per value and seed: ga.mutation_std or ga.crossover_rate (elitist_ga)",
+        help="a run per value and seed: ga.mutation_std or ga.crossover_rate (elitist_ga, averaging_ga)",
     )  # fmt: skip
     _cli.add_config_options(p)
     p.add_argument("--overwrite", action="store_true", help="replace runs already in --out")
