@@ -137,8 +137,7 @@ class ElitistGA(PopulationBasedAlgorithm):
 
     def _ask(self, key, state: ElitistState, params: ElitistParams):
         n_child = self.population_size - self._num_elites
-        order = jnp.argsort(state.fitness)
-        elites = state.population[order[: self._num_elites]]
+        elites = state.population[self._elite_rows(state)]
         k_tour, k_cross, k_mut = jax.random.split(key, 3)
         entrants = jax.random.randint(k_tour, (2, n_child, self.tournament_size), 0, self.population_size)
         winners = jnp.take_along_axis(
@@ -149,6 +148,10 @@ class ElitistGA(PopulationBasedAlgorithm):
         children = jnp.where(mask, p2, p1)
         children = children + params.mutation_std * jax.random.normal(k_mut, children.shape)
         return jnp.concatenate([elites, children]), state
+
+    def _elite_rows(self, state: ElitistState) -> jax.Array:
+        """The rows of the elites (num_elites,), best first: the next population's first rows."""
+        return jnp.argsort(state.fitness)[: self._num_elites]
 
     def _tell(self, key, population, fitness, state: ElitistState, params) -> ElitistState:
         return state.replace(population=population, fitness=fitness)
@@ -176,8 +179,7 @@ class AveragingGA(ElitistGA):
 
     def _ask(self, key, state: AveragingState, params: ElitistParams):
         population, _ = super()._ask(key, state, params)
-        # the same elites as ElitistGA's (its first rows, in this order): their running mean goes on
-        order = jnp.argsort(state.fitness)[: self._num_elites]
+        order = self._elite_rows(state)  # their running mean goes on
         n_child = self.population_size - self._num_elites
         carried = state.replace(
             fitness=jnp.concatenate([state.fitness[order], jnp.zeros(n_child, state.fitness.dtype)]),
