@@ -8,10 +8,12 @@ Imports no jax (``--help`` stays fast, and the CPU device count can still be set
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
@@ -134,6 +136,17 @@ def enable_cache(args: argparse.Namespace) -> None:
 _stopped_by = [signal.SIGINT]
 _RETRY_S = 0.25
 """Seconds between raises of a stop that has not arrived yet (see ``stop_on_signals``)."""
+_REPEAT = signal.SIGALRM
+"""The signal whose Python handler raises a pending stop again.  No OS signal is sent: a
+thread calls ``_thread.interrupt_main(_REPEAT)``, which does nothing once Python has put the
+default handlers back (at exit), where an OS timer's SIGALRM would kill the process."""
+_pending: list[threading.Event] = []
+"""The pending stop's "arrived" event, while one is pending (set by ``stop_code``)."""
+
+
+def _repeat(arrived: threading.Event) -> None:
+    while not arrived.wait(_RETRY_S):
+        _thread.interrupt_main(_REPEAT)
 
 
 def process_start() -> float:
@@ -157,15 +170,19 @@ def stop_on_signals() -> None:
     Python ignores an exception raised while it runs a gc callback or a ``__del__`` (jax
     registers a gc callback, and a signal during start-up often lands in it), so the stop is
     raised again every ``_RETRY_S`` s until ``stop_code()`` says it arrived, and the
-    swallowed one is not printed as a traceback."""
+    swallowed one is not printed as a traceback.  The repeats come from a daemon thread, not
+    an OS timer (see ``_REPEAT``)."""
 
     def stop(signum: int, frame: object) -> None:
         _stopped_by[0] = signum
-        signal.setitimer(signal.ITIMER_REAL, _RETRY_S, _RETRY_S)
+        if not _pending:
+            _pending.append(threading.Event())
+            threading.Thread(target=_repeat, args=(_pending[0],), daemon=True).start()
         raise KeyboardInterrupt
 
     def again(signum: int, frame: object) -> None:
-        if not isinstance(sys.exception(), KeyboardInterrupt):  # not while one is handled or unwinds
+        # not while one is handled or unwinds, nor once it arrived
+        if _pending and not isinstance(sys.exception(), KeyboardInterrupt):
             raise KeyboardInterrupt
 
     def unraisable(u: Any, report: Callable[[Any], None] = sys.unraisablehook) -> None:
@@ -173,7 +190,7 @@ def stop_on_signals() -> None:
             report(u)
 
     sys.unraisablehook = unraisable
-    signal.signal(signal.SIGALRM, again)
+    signal.signal(_REPEAT, again)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, stop)
 
@@ -181,7 +198,8 @@ def stop_on_signals() -> None:
 def stop_code() -> int:
     """The exit code of a command stopped by a signal: 128 + its number.  Call it where the
     stop is caught: it ends the repeats of ``stop_on_signals``."""
-    signal.setitimer(signal.ITIMER_REAL, 0)
+    if _pending:
+        _pending.pop().set()
     return 128 + _stopped_by[0]
 
 

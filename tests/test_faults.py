@@ -242,6 +242,34 @@ def test_a_stop_that_lands_in_a_finalizer_is_raised_again():
     assert p.stderr == ""  # the swallowed one is not printed as a traceback
 
 
+STOP_AT_EXIT = """
+import os, signal, time
+from quadstep import _cli
+
+_cli.stop_on_signals()
+
+
+class Finalized:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+
+
+Finalized()  # a stop swallowed, not yet raised again
+for sig in (signal.SIGALRM, signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, signal.SIG_DFL)  # as Python's finalisation does
+time.sleep(1.0)  # several repeat periods
+print("exited cleanly")
+"""
+
+
+def test_a_pending_stop_cannot_kill_the_process_once_python_restores_the_handlers():
+    """The stop's repeats send no OS signal: a process exiting with a stop pending (Python
+    restores the default handlers as it finalises) is not killed by SIGALRM (rc -14)."""
+    p = subprocess.run([sys.executable, "-c", STOP_AT_EXIT], capture_output=True, text=True, timeout=60)
+    assert (p.returncode, p.stdout) == (0, "exited cleanly\n"), (p.returncode, p.stdout, p.stderr)
+
+
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
 
