@@ -15,11 +15,9 @@ setup:
 train: setup
 	$(UV) run --frozen python -m quadstep.train $(ARGS)
 
-# the suite on two workers, then the signal-timing tests (tests/test_faults.py) alone: under two
-# workers' load a SIGTERM early in start-up once ended a run by SIGALRM (a bug, not yet found)
+# the suite on two pytest-xdist workers (pyproject's addopts); -n 0 runs one process
 test: setup
-	$(UV) run --frozen pytest -q --ignore=tests/test_faults.py $(ARGS)
-	$(UV) run --frozen pytest -q -n 0 tests/test_faults.py $(ARGS)
+	$(UV) run --frozen pytest -q $(ARGS)
 
 lint: setup
 	$(UV) run --frozen ruff check . && $(UV) run --frozen ruff format --check .

@@ -195,6 +195,14 @@ def stop_on_signals() -> None:
         signal.signal(sig, stop)
 
 
+def stopping() -> bool:
+    """Whether a stop (SIGINT/SIGTERM, ``stop_on_signals``) has come and not been caught yet.
+    A stop that lands while a C extension initialises comes out as that import's error
+    ("ImportError: initialization failed", not KeyboardInterrupt): a command that catches
+    another exception while this holds ends as stopped (``stop_code()``)."""
+    return bool(_pending)
+
+
 def stop_code() -> int:
     """The exit code of a command stopped by a signal: 128 + its number.  Call it where the
     stop is caught: it ends the repeats of ``stop_on_signals``."""
@@ -253,6 +261,7 @@ __all__ = [
     "error",
     "io_error",
     "stop_code",
+    "stopping",
     "exit_process",
     "stop_on_signals",
     "parser",

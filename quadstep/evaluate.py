@@ -76,6 +76,11 @@ def main(argv: list[str] | None = None) -> int:
         return _cli.stop_code()
     except OSError as e:  # e.g. a full disk while writing the plots or the video
         return _cli.io_error(e)
+    except Exception:
+        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+            raise
+        print("interrupted", file=sys.stderr)
+        return _cli.stop_code()
 
 
 def _main(argv: list[str] | None) -> int:

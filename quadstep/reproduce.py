@@ -49,6 +49,11 @@ def main(argv: list[str] | None = None) -> int:
         return _cli.stop_code()
     except OSError as e:
         return _cli.io_error(e, "once fixed, run the same command again to continue")
+    except Exception:
+        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+            raise
+        print("interrupted; run the same command again to continue", file=sys.stderr)
+        return _cli.stop_code()
 
 
 def _main(argv: list[str] | None) -> int:

@@ -225,6 +225,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # before the run was set up: nothing written
         print("interrupted", file=sys.stderr)
         return _cli.stop_code()
+    except Exception:
+        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+            raise
+        print("interrupted", file=sys.stderr)
+        return _cli.stop_code()
 
 
 def _main(argv: list[str] | None) -> int:

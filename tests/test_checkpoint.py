@@ -146,7 +146,7 @@ def test_a_checkpoint_of_another_config_says_what_differs(tmp_path, blocks, ctx)
     assert 'rollout.aggregate: "q25" != "min"' in str(e.value)
 
 
-@pytest.mark.parametrize("package", ["quadstep", "jax", "evosax", "mujoco-mjx"])
+@pytest.mark.parametrize("package", ["quadstep", "jax", "evosax", "mujoco-core", "mujoco-mjx"])
 def test_a_checkpoint_of_other_package_versions_is_refused(tmp_path, blocks, ctx, package):
     s1, rows1, _, _ = blocks
     template, cfg_dict, seed, vers = ctx
@@ -155,6 +155,21 @@ def test_a_checkpoint_of_other_package_versions_is_refused(tmp_path, blocks, ctx
     )
     with pytest.raises(CheckpointError, match=f"{package} 0.0.1 \\(checkpoint\\) != "):
         checkpoint.load(path, template, cfg_dict, seed, vers)
+
+
+def test_the_versions_name_the_mujoco_that_is_imported_and_older_checkpoints_still_resume(
+    tmp_path, blocks, ctx
+):
+    """``import mujoco`` comes from mujoco-core here (mujoco itself is not installed): its
+    version is recorded; a checkpoint written before that key was recorded still resumes."""
+    import mujoco
+
+    s1, rows1, _, _ = blocks
+    template, cfg_dict, seed, vers = ctx
+    assert mujoco.__version__ in (vers["mujoco"], vers["mujoco-core"])
+    older = {k: v for k, v in vers.items() if k != "mujoco-core"}
+    path = checkpoint.save(tmp_path, s1, rows1, rundir.METRIC_FIELDS, cfg_dict, seed, older)
+    checkpoint.load(path, template, cfg_dict, seed, vers)
 
 
 def test_a_checkpoint_of_another_seed_is_refused(tmp_path, blocks, ctx):

@@ -270,6 +270,35 @@ def test_a_pending_stop_cannot_kill_the_process_once_python_restores_the_handler
     assert (p.returncode, p.stdout) == (0, "exited cleanly\n"), (p.returncode, p.stdout, p.stderr)
 
 
+STOP_IN_AN_IMPORT = """
+import importlib, os, signal, time
+
+train = importlib.import_module("quadstep.train")
+
+
+class Finalized:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+
+
+def start_up(argv):
+    Finalized()  # the stop is swallowed, as in a C extension's initialisation, which then fails
+    raise ImportError("initialization failed")
+
+
+train._main = start_up
+print("rc", train.main([]))
+"""
+
+
+def test_a_stop_that_lands_in_an_extension_s_import_ends_as_a_stop_not_a_traceback():
+    """A SIGTERM while a C extension initialises (mujoco's, measured: 1 in 30 early SIGTERMs
+    under load) comes out as that import's ImportError: the command ends as stopped, 143."""
+    p = subprocess.run([sys.executable, "-c", STOP_IN_AN_IMPORT], capture_output=True, text=True, timeout=60)
+    assert (p.stdout, p.stderr) == ("rc 143\n", "interrupted\n"), (p.stdout, p.stderr)
+
+
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
 

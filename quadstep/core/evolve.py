@@ -18,9 +18,8 @@ instead of its newest, so a good gait survives one unlucky set of starts.
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
@@ -174,8 +173,8 @@ class AveragingGA(ElitistGA):
 
     def _init(self, key, params) -> AveragingState:
         base = super()._init(key, params)
-        fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
-        return AveragingState(**fields, evaluations=jnp.zeros(self.population_size, jnp.int32))
+        shared = {f.name: getattr(base, f.name) for f in fields(base)}
+        return AveragingState(**shared, evaluations=jnp.zeros(self.population_size, jnp.int32))
 
     def _ask(self, key, state: AveragingState, params: ElitistParams):
         population, _ = super()._ask(key, state, params)

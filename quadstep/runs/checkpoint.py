@@ -44,8 +44,9 @@ CKPT_DIR = "checkpoints"
 KEEP = 3
 """Checkpoints kept (the newest ones); older ones are removed after a new one is durable."""
 _NAME = re.compile(r"^ckpt-(\d{6,})\.npz$")
-VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax")
-"""Package versions that must match for a resumed run to continue bit for bit."""
+VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax")
+"""Package versions that must match for a resumed run to continue bit for bit (those the
+checkpoint recorded: one written before a key was recorded is not checked on it)."""
 
 
 # ----------------------------------------------------------------------------- state <-> arrays
@@ -258,7 +259,7 @@ def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict
     vdiff = [
         f"{k} {saved_v.get(k, '?')} (checkpoint) != {versions.get(k, '?')} (now)"
         for k in VERSION_KEYS
-        if saved_v.get(k) != versions.get(k)
+        if k in saved_v and saved_v[k] != versions.get(k)
     ]
     if vdiff:
         raise CheckpointError(

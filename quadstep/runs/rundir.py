@@ -117,7 +117,8 @@ def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"quadstep": __version__, "python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax", "numpy"):
+    # mujoco-core provides ``import mujoco`` where the mujoco distribution is not installed
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax", "numpy"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:

@@ -75,6 +75,12 @@ ARMS = (
         {"ga.strategy": "elitist_ga"},
     ),
     Arm(
+        "strict_stop",
+        "the default, stopping at 29 of 32 validation and then 87 of 96 confirmation starts "
+        "(a false stop at most 1.1 % a check, binomially, against 4.2 %)",
+        {"ga.stop_rate": 0.9, "ga.confirm_starts": 96},
+    ),
+    Arm(
         "paper_plain",
         "the paper's plain GA: evosax SimpleGA (no elites), 1 start, mean fitness",
         {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
@@ -137,7 +143,8 @@ ARMS = (
         ),
     ),
 )
-"""The study's arms, in the table's order: the default, the paper's plain GA, one ablation
+"""The study's arms, in the table's order: the default, the GA before it, a stricter stop,
+the paper's plain GA, one ablation
 per change of ours that keeps the stop (the champion's validation choice cannot be
 ablated while the stop uses the same validation starts), and evosax's strategies."""
 

@@ -402,7 +402,7 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
     successful held-out start (the world compiled with that step)."""
     import dataclasses
 
-    from quadstep.core import analysis, success
+    from quadstep.core import analysis, evolve, success
     from quadstep.core import world as world_mod
     from quadstep.runs.run import load
     from quadstep.viz import video
@@ -410,8 +410,6 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
     run = load(out / key)
     cfg = run.cfg.replace({"world.step_height_ratio": height, "rollout.random_terrain": False})
     w = world_mod.load(cfg.world)
-    from quadstep.core import evolve
-
     starts = evolve.run_starts(w, cfg, run.seed, "heldout")
     ev = analysis.Analyser(w, cfg).evaluate(run.best_genome, starts)
     ok = np.nonzero(success.episode_success(ev.summary))[0]

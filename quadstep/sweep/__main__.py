@@ -88,6 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return _cli.stop_code()
+    except Exception:
+        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+            raise
+        print("interrupted", file=sys.stderr)
+        return _cli.stop_code()
 
 
 def _main(argv: list[str] | None) -> int:
