@@ -195,12 +195,13 @@ def stop_on_signals() -> None:
         signal.signal(sig, stop)
 
 
-def stopping() -> bool:
-    """Whether a stop (SIGINT/SIGTERM, ``stop_on_signals``) has come and not been caught yet.
+def is_stop(e: BaseException) -> bool:
+    """Whether ``e``, caught by a command's ``main``, is a stop (``stop_on_signals``): its
+    KeyboardInterrupt, or any Exception (not SystemExit) while a stop has come and not been caught.
     A stop that lands while a C extension initialises comes out as that import's error
-    ("ImportError: initialization failed", not KeyboardInterrupt): a command that catches
-    another exception while this holds ends as stopped (``stop_code()``)."""
-    return bool(_pending)
+    ("ImportError: initialization failed", measured with mujoco's): the command still ends
+    as stopped (``stop_code()``)."""
+    return isinstance(e, KeyboardInterrupt) or (isinstance(e, Exception) and bool(_pending))
 
 
 def stop_code() -> int:
@@ -261,7 +262,7 @@ __all__ = [
     "error",
     "io_error",
     "stop_code",
-    "stopping",
+    "is_stop",
     "exit_process",
     "stop_on_signals",
     "parser",

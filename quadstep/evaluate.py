@@ -71,13 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     _cli.stop_on_signals()
     try:
         return _main(argv)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return _cli.stop_code()
     except OSError as e:  # e.g. a full disk while writing the plots or the video
         return _cli.io_error(e)
-    except Exception:
-        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+    except BaseException as e:
+        if not _cli.is_stop(e):
             raise
         print("interrupted", file=sys.stderr)
         return _cli.stop_code()

@@ -44,13 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     _cli.stop_on_signals()
     try:
         return _main(argv)
-    except KeyboardInterrupt:  # a seed's training prints how to resume; the same command resumes
-        print("interrupted; run the same command again to continue", file=sys.stderr)
-        return _cli.stop_code()
     except OSError as e:
         return _cli.io_error(e, "once fixed, run the same command again to continue")
-    except Exception:
-        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+    except BaseException as e:  # a seed's training prints how to resume; the same command resumes
+        if not _cli.is_stop(e):
             raise
         print("interrupted; run the same command again to continue", file=sys.stderr)
         return _cli.stop_code()

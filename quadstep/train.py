@@ -222,13 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     _cli.stop_on_signals()  # first: a SIGTERM while jax imports stops cleanly too
     try:
         return _main(argv)
-    except KeyboardInterrupt:  # before the run was set up: nothing written
-        print("interrupted", file=sys.stderr)
-        return _cli.stop_code()
-    except Exception:
-        if not _cli.stopping():  # a stop that landed in a C extension's import: its ImportError
+    except BaseException as e:
+        if not _cli.is_stop(e):
             raise
-        print("interrupted", file=sys.stderr)
+        print("interrupted", file=sys.stderr)  # before the run was set up: nothing written
         return _cli.stop_code()
 
 
