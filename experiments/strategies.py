@@ -3,6 +3,7 @@
 python experiments/strategies.py --search                      # each arm's small parameter search
 python experiments/strategies.py --arms default,cma_es --seeds 0-9
 python experiments/strategies.py --report-only                 # the table and the plot from what ran
+python experiments/strategies.py --report-only --out runs/strategies --export docs/data/strategies
 """
 
 import argparse
@@ -40,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-study", action="store_true", help="stop after the search")
     p.add_argument("--report-only", action="store_true", help="only write the table and the plot from OUT")
+    p.add_argument(
+        "--export",
+        metavar="DIR",
+        help="then copy OUT's record (search.json, each arm's config.json, each run's outcome.json) to DIR",
+    )
     return p
 
 
@@ -63,9 +69,13 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         print(st.report(out, arms), end="")
         print(f"wrote {out / 'strategies.md'}, {out / 'strategies.png'}, {out / 'strategies.json'}")
+        if args.export:
+            print(f"exported {len(st.export(out, Path(args.export)))} files to {args.export}")
     except QuadstepError as e:
         return _cli.error(e)
-    except KeyboardInterrupt:
+    except BaseException as e:
+        if not _cli.is_stop(e):
+            raise
         print("interrupted; run the same command again to continue", file=sys.stderr)
         return _cli.stop_code()
     return 0

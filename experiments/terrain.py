@@ -51,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         print(tr.report(out, judged, cases, gif=not args.no_gif), end="")
     except QuadstepError as e:
         return _cli.error(e)
-    except KeyboardInterrupt:
+    except BaseException as e:
+        if not _cli.is_stop(e):
+            raise
         print("interrupted; run the same command again to continue", file=sys.stderr)
         return _cli.stop_code()
     return 0

@@ -19,6 +19,7 @@ make_mesh defaults to Explicit, and MJX then raises ShardingTypeError).
 from __future__ import annotations
 
 import os
+import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,10 +28,24 @@ from quadstep.errors import DeviceError
 
 
 def cpu_count() -> int:
+    """The CPU cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; the platform's name where there is none):
+    timings of different models do not compare, so runs and benchmarks record it."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 NO_YNN_FUSION = "--xla_cpu_experimental_ynn_fusion_type="

@@ -57,7 +57,7 @@ def _outcome(seed, t, ok=True, stopped=True):
         "seed": seed, "succeeded": ok, "succeeded_native": ok, "stopped": stopped,
         "false_stop": stopped and not ok, "time_to_success_s": t if ok else None,
         "best_fitness": 100.0 + seed, "wall_s": (t or 500.0) + 20, "heldout_mjx": 0.9 if ok else 0.1,
-        "heldout_native": 0.9 if ok else 0.1, "generations_run": 10,
+        "heldout_native": 0.9 if ok else 0.1, "generations_run": 10, "env_steps": 1_000_000 * (seed + 1),
     }  # fmt: skip
 
 
@@ -77,10 +77,35 @@ def test_the_report_tabulates_and_plots_what_ran(tmp_path):
         d.mkdir(parents=True)
         (d / st.OUTCOME).write_text(json.dumps(_outcome(i, t)))
     text = st.report(tmp_path, st.ARMS)
-    assert "| default | defaults | 2 | 2/2 | 2/2 | 0 | 120 [90, 150] | 105–135 | 150 | 100 |" in text
+    assert "| default | defaults | 2 | 2/2 | 2/2 | 0 | 120 [90, 150] | 105–135 | 150 | 1.5 | 100 |" in text
     assert "cma_es" not in text  # nothing ran
     assert (tmp_path / "strategies.png").stat().st_size > 0
     assert json.loads((tmp_path / "strategies.json").read_text())["default"]["successes"] == 2
+
+
+def test_an_exported_record_rebuilds_the_report_without_the_run_directories(tmp_path):
+    out, kept = tmp_path / "study", tmp_path / "record"
+    for i, t in enumerate([90.0, 150.0]):
+        d = out / "default" / f"seed{i}"
+        d.mkdir(parents=True)
+        (d / st.OUTCOME).write_text(json.dumps(_outcome(i, t)))
+        (d / "metrics.csv").write_text("big\n")  # a run directory's files stay behind
+    config.save(st.arm_config(st.arm("default")), out / "default" / "config.json")
+    # a record of a run whose table showed no best fitness (transcribed) is kept as it is
+    old = {**_outcome(2, None, ok=False, stopped=False), "best_fitness": None, "wall_s": None}
+    (kept / "default" / "seed2").mkdir(parents=True)
+    (kept / "default" / "seed2" / st.OUTCOME).write_text(json.dumps(old))
+    written = st.export(out, kept)
+    assert sorted(p.relative_to(kept).as_posix() for p in written) == [
+        "default/config.json", "default/seed0/outcome.json", "default/seed1/outcome.json"
+    ]  # fmt: skip
+    assert not (kept / "default" / "seed0" / "metrics.csv").exists()
+    text = st.report(kept, st.ARMS)
+    assert (
+        "| default | defaults | 3 | 2/3 | 2/3 | 0 | 150 [90, never] | 120–never | never | 2.0 | 100 |" in text
+    )
+    with pytest.raises(RunError, match="the study's own directory"):
+        st.export(out, out)
 
 
 def test_the_report_shows_the_search_and_its_choice(tmp_path):

@@ -158,8 +158,9 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     """ga.mutation_std differs per run as a vmapped strategy param (an argument of the compiled
     block), where a single run compiles it in as a constant; XLA simplifies the mutation
     ``std * normal`` with a constant std otherwise than with an argument, so the mutated genes
-    differ in the last bit (measured: at most 6e-8, 1-2 ulp, after a block; the fitness of
-    tiny_cfg's generations is the same).  Runs of one config (a seeds sweep) get the
+    differ in the last bit (measured: at most 6e-8, 1-2 ulp, after a block), and so may the
+    fitness (equal on the Intel Xeon of 16 Dec; one value an ulp apart on an AVX2 AMD EPYC,
+    17 Dec).  Runs of one config (a seeds sweep) get the
     constant, and are bit for bit (the test above).  A run that is not live (it stopped at
     success) keeps its state bit for bit while the others evolve."""
     import jax
@@ -178,7 +179,7 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     one, _ = evs[1].block(None, evs[1].init(), total)
     a, b = core_sweep.unstack(swept, 1), jax.device_get(one)
     assert np.abs(a.strategy.population - b.strategy.population).max() <= 2e-7
-    assert np.array_equal(a.strategy.fitness, b.strategy.fitness)
+    np.testing.assert_allclose(a.strategy.fitness, b.strategy.fitness, rtol=1e-6)
     assert int(a.generation) == int(b.generation) == cfg.ga.generations_per_call
 
     frozen, _ = ev.block(None, start, ev.keys, ev.params, np.array([False, True]), total)

@@ -177,7 +177,12 @@ def test_drawn_terrains_run_natively_as_each_terrain_alone(kind, updates):
             genomes, start
         )
         for f, a, b in zip(rollout.Summary._fields, together, alone, strict=True):
-            np.testing.assert_array_equal(np.asarray(a)[:, k], np.asarray(b)[:, 0], err_msg=f)
+            # to float32 rounding: on some CPUs the controller's matrix products round a batch
+            # of 3 otherwise than a batch of 1 (an ulp of 4 s episodes' figures on an AVX2 AMD
+            # EPYC, 17 Dec 2026; bit for bit on the Intel Xeon before)
+            np.testing.assert_allclose(
+                np.asarray(a)[:, k], np.asarray(b)[:, 0], rtol=1e-5, atol=1e-5, err_msg=f
+            )
     assert np.ptp(together.final_distance) > 0.01  # the episodes went different ways
 
 

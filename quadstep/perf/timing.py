@@ -44,18 +44,9 @@ def machine() -> dict[str, Any]:
     """The machine the figures come from: date, CPU, cores, load, jax devices, XLA flags."""
     import jax
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
     return {
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "cpu": cpu,
+        "cpu": devices.cpu_model(),
         "cores": devices.cpu_count(),
         "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "jax_devices": [str(d) for d in jax.local_devices()],

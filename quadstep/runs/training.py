@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from quadstep import __version__, distributed
+from quadstep import __version__, devices, distributed
 from quadstep import constants as C
 from quadstep.errors import Interrupted, QuadstepError, RunError
 from quadstep.runs import checkpoint, progress, rundir, until_success
@@ -295,6 +295,8 @@ def _plan_here(s: _Setup, fresh, resume: bool, overwrite: bool, argv: list[str],
         "argv": argv,
         "versions": s.versions,
         "devices": [str(d) for d in devs],
+        # a run's times compare only with runs of the same CPU model and cores
+        "machine": {"cpu": devices.cpu_model(), "cores": devices.cpu_count()},
         "engine": s.evolver.engine,
         "started": _now(),
         "episode_steps": rollout.n_steps(s.cfg),

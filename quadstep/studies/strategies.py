@@ -14,11 +14,14 @@ population x starts x steps.  A run's outcome:
                    generation when it ran to its budget and passed; none (censored) when
                    it failed (both from the command's start, before the final judgement)
   false_stop       stopped at a validation success that the held-out starts refused
+  env_steps        the training env-steps it ran (its generations x population x starts x
+                   steps): to success when it succeeded, a measure no machine changes
 
 Layout under ``out``: ``<arm>/config.json`` (the arm's resolved config), ``<arm>/seed<N>/``
-(a run directory, and ``outcome.json``: the figures above and the native-MuJoCo held-out
-success); ``search/<arm>-<i>/...`` the same for the parameter search.  A finished run is
-kept; an unfinished one is trained again from scratch (its clock must start with it).
+(a run directory, and ``outcome.json``: the figures above, the native-MuJoCo held-out
+success, the machine); ``search/<arm>-<i>/...`` the same for the parameter search.  A
+finished run is kept; an unfinished one is trained again from scratch (its clock must start
+with it).  ``export`` copies the small files (the record) elsewhere, to keep in git.
 """
 
 from __future__ import annotations
@@ -161,15 +164,21 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
     generations as ``budget`` env-steps buy at its population x starts x steps."""
     from quadstep.core import config as config_mod
-    from quadstep.core import rollout
 
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
     cfg = cfg.replace({**a.updates, **(setting or {}), "ga.until_success": True})
-    per_generation = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
-    cfg = cfg.replace(**{"ga.generations": max(1, budget // per_generation)})
+    cfg = cfg.replace(**{"ga.generations": max(1, budget // env_steps_per_generation(cfg))})
     config_mod.validate(cfg)
     return cfg
+
+
+def env_steps_per_generation(cfg: Config) -> int:
+    """The training env-steps of one generation (population x starts x steps; the stop's
+    checks not counted, as in ``BUDGET``)."""
+    from quadstep.core import rollout
+
+    return cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
 
 
 def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
@@ -216,6 +225,7 @@ def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
     ok = bool(s["heldout"]["succeeded"])
     stop = s.get("until_success", {})
     t = stop.get("time_to_success_s") if stop.get("stopped") else run.metrics[-1]["elapsed_s"]
+    generations = int(run.meta.get("generations_run", len(run.metrics)))
     return {
         "seed": run.seed,
         "succeeded": ok,
@@ -225,9 +235,12 @@ def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
         "stopped": bool(stop.get("stopped")),
         "false_stop": bool(stop.get("stopped")) and not ok,
         "time_to_success_s": float(t) if ok else None,
-        "generations_run": int(run.meta.get("generations_run", len(run.metrics))),
+        "generations_run": generations,
+        "env_steps": generations * env_steps_per_generation(run.cfg),
         "best_fitness": float(s["best_fitness"]),
         "wall_s": round(wall_s, 2),
+        "started": run.meta.get("started"),
+        "machine": run.meta.get("machine"),
     }
 
 
@@ -242,6 +255,10 @@ def summarise(outcomes: Sequence[dict[str, Any]], rng_seed: int = 0) -> dict[str
     rng = np.random.default_rng(rng_seed)
     boot = _quantile(rng.choice(times, (10_000, n)), 0.5, axis=1) if n else np.array([np.inf])
     q = lambda a, p: float(_quantile(a, p)) if n else float("inf")  # noqa: E731
+    # a record transcribed from a table that did not show it has no best fitness (``export``)
+    fit = [o["best_fitness"] for o in outcomes if o.get("best_fitness") is not None]
+    # the env-steps to success: what a faster or slower machine does not change
+    steps = np.array([o["env_steps"] if o["time_to_success_s"] is not None else np.inf for o in outcomes])
     return {
         "seeds": n,
         "successes": int(sum(o["succeeded"] for o in outcomes)),
@@ -252,7 +269,8 @@ def summarise(outcomes: Sequence[dict[str, Any]], rng_seed: int = 0) -> dict[str
         "q75_s": q(times, 0.75),
         "median_ci95_s": (float(_quantile(boot, 0.025)), float(_quantile(boot, 0.975))),
         "worst_s": float(times.max()) if n else float("inf"),
-        "median_best_fitness": float(np.median([o["best_fitness"] for o in outcomes])) if n else float("nan"),
+        "median_env_steps": q(steps, 0.5),
+        "median_best_fitness": float(np.median(fit)) if fit else float("nan"),
     }
 
 
@@ -324,16 +342,40 @@ def outcomes(out: Path, a: Arm) -> list[dict[str, Any]]:
     return [json.loads(f.read_text()) for f in files]
 
 
-def _s(v: float) -> str:
-    return "never" if not np.isfinite(v) else f"{v:.0f}"
+def export(out: Path, dest: Path) -> list[Path]:
+    """Copy the study's record (its search.json, every arm's config.json and every finished
+    run's outcome.json: a few kB, where the run directories are hundreds of MB) from out to
+    dest, in the same layout, so that ``report(dest, ...)`` rebuilds the table and the plot
+    and a repository can keep them; the files written.  A record already in dest is
+    replaced by out's; dest's others are kept."""
+    out, dest = Path(out), Path(dest)
+    if out.resolve() == dest.resolve():
+        raise RunError(f"export: {dest} is the study's own directory; name another")
+    files = [out / SEARCH / "search.json", *out.glob("*/config.json"), *out.glob(f"*/seed*/{OUTCOME}")]
+    written = []
+    for f in filter(Path.is_file, files):
+        to = dest / f.relative_to(out)
+        to.parent.mkdir(parents=True, exist_ok=True)
+        to.write_bytes(f.read_bytes())
+        written.append(to)
+    return written
+
+
+def _s(v: float, fmt: str = ".0f") -> str:
+    return "never" if not np.isfinite(v) else f"{v:{fmt}}"
+
+
+def _fit(v: float) -> str:
+    return "n/a" if np.isnan(v) else f"{v:.0f}"
 
 
 def table(out: Path, arms: Sequence[Arm]) -> str:
     """The study's table (markdown): one row per arm with finished runs."""
     lines = [
         "| arm | setting | seeds | success (MJX) | success (native) | false stops | time to success, "
-        "median [95 % CI] (s) | quartiles (s) | worst (s) | best fitness (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "median [95 % CI] (s) | quartiles (s) | worst (s) | env-steps to success, median (M) | "
+        "best fitness (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in arms:
         outs = outcomes(out, a)
@@ -350,7 +392,8 @@ def table(out: Path, arms: Sequence[Arm]) -> str:
             f"| {a.name} | {shown} | {s['seeds']} | {s['successes']}/{s['seeds']} | "
             f"{s['successes_native']}/{s['seeds']} | {s['false_stops']} | {_s(s['median_s'])} "
             f"[{_s(lo)}, {_s(hi)}] | {_s(s['q25_s'])}–{_s(s['q75_s'])} | {_s(s['worst_s'])} | "
-            f"{s['median_best_fitness']:.0f} |"
+            f"{_s(s['median_env_steps'] / 1e6, '.1f')} | "
+            f"{_fit(s['median_best_fitness'])} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -392,7 +435,7 @@ def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
         if not outs:
             continue
         t = np.sort([o["time_to_success_s"] for o in outs if o["time_to_success_s"] is not None])
-        t_max = max(t_max, float(np.max([o["wall_s"] for o in outs])))
+        t_max = max(t_max, *(o.get("wall_s") or o["time_to_success_s"] or 0.0 for o in outs))
         frac = np.arange(1, len(t) + 1) / len(outs)
         ax.step(np.r_[0, t], np.r_[0, frac], where="post", label=f"{a.name} ({len(outs)} seeds)")
     ax.set_xlim(0, t_max * 1.02)
