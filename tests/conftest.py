@@ -28,6 +28,15 @@ def cache_dir(tmp_path_factory):
     return d
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(cache_dir):
+    """The tests' own compiles use the session's cache too: each pytest-xdist worker compiles
+    the shared fixtures (tiny_evolver, tiny_analyser, ...), and the second loads the first's."""
+    from quadstep import devices
+
+    devices.enable_compilation_cache(cache_dir)
+
+
 @pytest.fixture(scope="session")
 def tiny_cfg():
     from quadstep.core import config
