@@ -93,6 +93,7 @@ def test_an_exported_record_rebuilds_the_report_without_the_run_directories(tmp_
     config.save(st.arm_config(st.arm("default")), out / "default" / "config.json")
     # a record of a run whose table showed no best fitness (transcribed) is kept as it is
     old = {**_outcome(2, None, ok=False, stopped=False), "best_fitness": None, "wall_s": None}
+    old["machine"] = {"cpu": "another CPU", "cores": 2}  # the others name none: two kinds
     (kept / "default" / "seed2").mkdir(parents=True)
     (kept / "default" / "seed2" / st.OUTCOME).write_text(json.dumps(old))
     written = st.export(out, kept)
@@ -102,8 +103,10 @@ def test_an_exported_record_rebuilds_the_report_without_the_run_directories(tmp_
     assert not (kept / "default" / "seed0" / "metrics.csv").exists()
     text = st.report(kept, st.ARMS)
     assert (
-        "| default | defaults | 3 | 2/3 | 2/3 | 0 | 150 [90, never] | 120–never | never | 2.0 | 100 |" in text
+        "| default * | defaults | 3 | 2/3 | 2/3 | 0 | 150 [90, never] | 120–never | never | 2.0 | 100 |"
+        in text
     )
+    assert "more than one CPU model" in text and "more than one CPU model" not in st.table(out, st.ARMS)
     with pytest.raises(RunError, match="the study's own directory"):
         st.export(out, out)
 

@@ -377,11 +377,14 @@ def table(out: Path, arms: Sequence[Arm]) -> str:
         "best fitness (median) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    mixed = False
     for a in arms:
         outs = outcomes(out, a)
         if not outs:
             continue
         s = summarise(outs)
+        cpus = {(o.get("machine") or {}).get("cpu") for o in outs}
+        mixed |= len(cpus) > 1
         try:
             setting = {**a.updates, **chosen_setting(out, a)}
         except RunError:
@@ -389,11 +392,16 @@ def table(out: Path, arms: Sequence[Arm]) -> str:
         shown = ", ".join(f"{k}={v}" for k, v in setting.items() if k != "ga.champion_starts") or "defaults"
         lo, hi = s["median_ci95_s"]
         lines.append(
-            f"| {a.name} | {shown} | {s['seeds']} | {s['successes']}/{s['seeds']} | "
+            f"| {a.name}{' *' if len(cpus) > 1 else ''} | {shown} | {s['seeds']} | {s['successes']}/{s['seeds']} | "
             f"{s['successes_native']}/{s['seeds']} | {s['false_stops']} | {_s(s['median_s'])} "
             f"[{_s(lo)}, {_s(hi)}] | {_s(s['q25_s'])}–{_s(s['q75_s'])} | {_s(s['worst_s'])} | "
             f"{_s(s['median_env_steps'] / 1e6, '.1f')} | "
             f"{_fit(s['median_best_fitness'])} |"
+        )
+    if mixed:
+        lines.append(
+            "\n\\* its runs ran on more than one CPU model (`machine` in outcome.json): its times "
+            "do not compare, its env-steps do."
         )
     return "\n".join(lines) + "\n"
 
