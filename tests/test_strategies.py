@@ -24,7 +24,7 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
         for setting in a.search or ({},):
             cfg = st.arm_config(a, setting)
             assert cfg.ga.until_success and cfg.ga.champion_starts >= 1
-            per_gen = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
+            per_gen = rollout.env_steps_per_generation(cfg)
             assert st.BUDGET - per_gen < cfg.ga.generations * per_gen <= st.BUDGET
     assert st.arm_config(st.arm("default")).ga.generations == config.default_config().ga.generations
     assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"

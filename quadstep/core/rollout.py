@@ -113,7 +113,14 @@ def resolve_engine(engine: str) -> str:
 
 
 def n_steps(cfg: Config) -> int:
+    """Physics steps of one episode (episode_seconds / timestep, at least 1)."""
     return max(1, round(cfg.rollout.episode_seconds / cfg.world.timestep))
+
+
+def env_steps_per_generation(cfg: Config) -> int:
+    """The training env-steps of one generation: population x starts x ``n_steps`` (the
+    stop's validation checks not counted)."""
+    return cfg.ga.population * cfg.rollout.n_starts * n_steps(cfg)
 
 
 class Start(NamedTuple):

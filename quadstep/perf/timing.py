@@ -193,8 +193,7 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
     peak = _device_peak()
     if peak and engine == "mjx":
         info["device_peak_bytes"] = peak
-    steps = cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
-    return Timed(engine, call, steps, info)
+    return Timed(engine, call, rollout.env_steps_per_generation(cfg), info)
 
 
 def _population(world: World, cfg: Config) -> tuple[Any, Any]:

@@ -551,7 +551,7 @@ class _Loop:
         # elapsed_s goes on from the last row a resumed run recorded (a killed part's rest is lost)
         before = metrics[-1].get("elapsed_s", 0.0) if metrics else 0.0
         self.elapsed_before = before if isinstance(before, int | float) else 0.0
-        self.steps_per_gen = s.cfg.ga.population * s.cfg.rollout.n_starts * rollout.n_steps(s.cfg)
+        self.steps_per_gen = rollout.env_steps_per_generation(s.cfg)
         self.gen_walls: list[float] = []
         self.check_s = 0.0  # seconds in the until_success checks (not in wall_s)
         self.n = 0

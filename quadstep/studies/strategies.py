@@ -164,21 +164,14 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
     generations as ``budget`` env-steps buy at its population x starts x steps."""
     from quadstep.core import config as config_mod
+    from quadstep.core import rollout
 
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
     cfg = cfg.replace({**a.updates, **(setting or {}), "ga.until_success": True})
-    cfg = cfg.replace(**{"ga.generations": max(1, budget // env_steps_per_generation(cfg))})
+    cfg = cfg.replace(**{"ga.generations": max(1, budget // rollout.env_steps_per_generation(cfg))})
     config_mod.validate(cfg)
     return cfg
-
-
-def env_steps_per_generation(cfg: Config) -> int:
-    """The training env-steps of one generation (population x starts x steps; the stop's
-    checks not counted, as in ``BUDGET``)."""
-    from quadstep.core import rollout
-
-    return cfg.ga.population * cfg.rollout.n_starts * rollout.n_steps(cfg)
 
 
 def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
@@ -213,7 +206,7 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
 def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
     """A finished run's figures: held-out success (MJX from summary.json, native MuJoCo
     re-run here), the stop, the time to success (module docstring), best fitness."""
-    from quadstep.core import evolve, success
+    from quadstep.core import evolve, rollout, success
     from quadstep.core import native as native_mod
     from quadstep.runs.run import load
 
@@ -236,7 +229,7 @@ def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
         "false_stop": bool(stop.get("stopped")) and not ok,
         "time_to_success_s": float(t) if ok else None,
         "generations_run": generations,
-        "env_steps": generations * env_steps_per_generation(run.cfg),
+        "env_steps": generations * rollout.env_steps_per_generation(run.cfg),
         "best_fitness": float(s["best_fitness"]),
         "wall_s": round(wall_s, 2),
         "started": run.meta.get("started"),
