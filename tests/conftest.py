@@ -10,7 +10,8 @@ from quadstep import devices  # noqa: E402  (imports no jax)
 
 os.environ["XLA_FLAGS"] = devices.xla_flags(2, os.environ.get("XLA_FLAGS", ""))
 # The suite compiles far more than it runs (tiny shapes): XLA's backend optimisations off
-# halve an MJX rollout's compile (23 -> 13 s on 2 cores) for the same results, bit for bit.
+# nearly halve an MJX rollout's compile (23 -> 13 s on 2 cores), its episodes the same bit
+# for bit where compared (8 episodes of 5 steps).
 # An environment variable, not a flag in XLA_FLAGS: the CLI tests' subprocesses inherit it
 # where they drop XLA_FLAGS to set their own device count.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
