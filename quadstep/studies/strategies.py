@@ -459,6 +459,7 @@ def report(out: Path, arms: Sequence[Arm]) -> str:
     found = search_table(out)
     (out / "strategies.md").write_text(text + (f"\nThe parameter search:\n\n{found}" if found else ""))
     plot(out, arms, out / "strategies.png")
-    summary = {a.name: summarise(outcomes(out, a)) for a in arms if outcomes(out, a)}
+    runs = {a.name: outcomes(out, a) for a in arms}
+    summary = {name: summarise(outs) for name, outs in runs.items() if outs}
     (out / "strategies.json").write_text(json.dumps(summary, indent=2) + "\n")
     return text
