@@ -65,6 +65,8 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
         assert _positive(row["warm_start"]["compile_s"]) and _positive(row["warm_start"]["total_s"]), row
     assert res["warm_start_s"] == nt["warm_start"]["total_s"]
     assert res["machine"]["cores"] >= 1 and res["config"]["ga"]["population"] == 4
+    # the suite compiles unoptimised (conftest): the bench must say so, in its record and its first line
+    assert res["machine"]["optimizations_disabled"] and "XLA optimisations OFF" in r.stdout
     profile = {row["engine"]: row for row in res["main"] if "physics only" in row["engine"]}
     assert {"mjx physics only", "native physics only"} <= profile.keys(), list(profile)
     assert all(_positive(row["env_steps_per_s"]) for row in profile.values())

@@ -43,10 +43,16 @@ def row_line(label: str, r: dict[str, Any]) -> str:
 
 
 def machine_line(m: dict[str, Any], jax_version: str) -> str:
-    """The first line: date, CPU, cores, load and the jax devices."""
+    """The first line: date, CPU, cores, load and the jax devices (and a warning when XLA's
+    optimisations were off)."""
     return (
         f"quadstep bench  {m['date']}  {m['cpu']}, {m['cores']} cores, load {m['load_avg_1_5_15']}, "
         f"jax {jax_version} on {len(m['jax_devices'])} {m['platform']} device(s)"
+        + (
+            "  [XLA optimisations OFF (JAX_DISABLE_MOST_OPTIMIZATIONS): not the trained program's speed]"
+            if m.get("optimizations_disabled")
+            else ""
+        )
     )
 
 

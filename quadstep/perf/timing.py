@@ -41,7 +41,9 @@ def _median(xs: list[float]) -> float:
 
 
 def machine() -> dict[str, Any]:
-    """The machine the figures come from: date, CPU, cores, load, jax devices, XLA flags."""
+    """The machine the figures come from: date, CPU, cores, load, jax devices, XLA flags, and
+    whether XLA's backend optimisations are off (``JAX_DISABLE_MOST_OPTIMIZATIONS``, as the
+    test suite sets it: figures made so are not the trained program's)."""
     import jax
 
     return {
@@ -52,6 +54,7 @@ def machine() -> dict[str, Any]:
         "jax_devices": [str(d) for d in jax.local_devices()],
         "platform": jax.default_backend(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "optimizations_disabled": bool(jax.config.values["jax_disable_most_optimizations"]),
         "python": platform.python_version(),
     }
 

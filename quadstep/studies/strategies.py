@@ -30,7 +30,7 @@ import json
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -362,8 +362,16 @@ def _fit(v: float) -> str:
     return "n/a" if np.isnan(v) else f"{v:.0f}"
 
 
-def table(out: Path, arms: Sequence[Arm]) -> str:
-    """The study's table (markdown): one row per arm with finished runs."""
+def all_outcomes(out: Path, arms: Sequence[Arm]) -> dict[str, list[dict[str, Any]]]:
+    """Every arm's finished outcomes under out, by arm name (read once, for the table, the
+    plot and the summary)."""
+    return {a.name: outcomes(out, a) for a in arms}
+
+
+def table(out: Path, arms: Sequence[Arm], runs: Mapping[str, list[dict[str, Any]]] | None = None) -> str:
+    """The study's table (markdown): one row per arm with finished runs; runs as
+    `all_outcomes` gives it (read from out when None)."""
+    runs = all_outcomes(out, arms) if runs is None else runs
     lines = [
         "| arm | setting | seeds | success (MJX) | success (native) | false stops | time to success, "
         "median [95 % CI] (s) | quartiles (s) | worst (s) | env-steps to success, median (M) | "
@@ -372,7 +380,7 @@ def table(out: Path, arms: Sequence[Arm]) -> str:
     ]
     mixed = False
     for a in arms:
-        outs = outcomes(out, a)
+        outs = runs[a.name]
         if not outs:
             continue
         s = summarise(outs)
@@ -422,8 +430,12 @@ def search_table(out: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
-    """Fraction of seeds with a successful gait against wall time, one curve per arm."""
+def plot(
+    out: Path, arms: Sequence[Arm], path: Path, runs: Mapping[str, list[dict[str, Any]]] | None = None
+) -> None:
+    """Fraction of seeds with a successful gait against wall time, one curve per arm; runs as
+    `all_outcomes` gives it (read from out when None)."""
+    runs = all_outcomes(out, arms) if runs is None else runs
     import matplotlib
 
     matplotlib.use("Agg")
@@ -432,7 +444,7 @@ def plot(out: Path, arms: Sequence[Arm], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     t_max = 60.0
     for a in arms:
-        outs = outcomes(out, a)
+        outs = runs[a.name]
         if not outs:
             continue
         t = np.sort([o["time_to_success_s"] for o in outs if o["time_to_success_s"] is not None])
@@ -455,11 +467,11 @@ def report(out: Path, arms: Sequence[Arm]) -> str:
     """Write out/strategies.md (the table, and the search's) and out/strategies.png (the plot);
     the study's table."""
     out = Path(out)
-    text = table(out, arms)
+    runs = all_outcomes(out, arms)
+    text = table(out, arms, runs)
     found = search_table(out)
     (out / "strategies.md").write_text(text + (f"\nThe parameter search:\n\n{found}" if found else ""))
-    plot(out, arms, out / "strategies.png")
-    runs = {a.name: outcomes(out, a) for a in arms}
+    plot(out, arms, out / "strategies.png", runs)
     summary = {name: summarise(outs) for name, outs in runs.items() if outs}
     (out / "strategies.json").write_text(json.dumps(summary, indent=2) + "\n")
     return text
