@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadstep import trace_cache
 from quadstep.core import rollout, success
 
 if TYPE_CHECKING:
@@ -39,6 +40,15 @@ class Evaluation(NamedTuple):
         return [success.order_from_first_steps(f) for f in np.asarray(self.summary.foot_on_step)]
 
 
+def rollout_key(world: World, cfg: Config) -> dict:
+    """What an MJX rollout's trace closes over beyond quadstep's source (``trace_cache``):
+    the config but its GA and video sections (which no rollout reads), and the model."""
+    from quadstep.core import config
+
+    sections = {k: v for k, v in config.to_dict(cfg).items() if k not in ("ga", "video")}
+    return {"config": sections, "model": trace_cache.model_digest(world.model)}
+
+
 class Analyser:
     """Jitted analysis rollouts of one genome from up to ``n`` starts."""
 
@@ -51,7 +61,10 @@ class Analyser:
         )
         self.mx = _mjx.put_model(world.model)
         one = rollout.make_rollout(world, cfg, record=True)
-        self._run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
+        # its trace (10-12 s on 2 cores) kept on disk: every run's end and every evaluate needs it
+        self._run = trace_cache.cached_jit(
+            jax.vmap(one, in_axes=(None, None, 0)), "analysis", rollout_key(world, cfg)
+        )
 
     def evaluate(self, genome: np.ndarray | jax.Array, starts: rollout.Start) -> Evaluation:
         """The genome (G,) from each of k <= n starts: summary fields (k,), trajectory (k, T, ...)."""

@@ -1,0 +1,141 @@
+"""Traced programs kept on disk, beside JAX's compilation cache.
+
+JAX's persistent compilation cache keeps what XLA compiled, but every process still
+traces and lowers the Python first: for the MJX analysis rollout that is 10-12 s on 2 CPU
+cores (MJX's forward pass traced under ``vmap``), paid again by every training run's end,
+every ``quadstep.evaluate`` and every resume.  ``cached_jit`` keeps the lowered program
+(``jax.export``, serialised) in ``<compilation cache>/traced/``; a later process with the
+same code, versions, model, settings and argument shapes loads it (well under a second)
+and the compilation cache then finds its executable.
+
+Off (a plain ``jax.jit``) wherever the compilation cache is off: ``--cache-dir ''``, and
+multi-process runs (``devices.enable_compilation_cache``).  An entry is keyed by a digest
+of everything the trace depends on, so a stale one is never used:
+
+- quadstep's own source (every ``.py`` file of the package), so any edit misses;
+- the versions of jax, jaxlib, mujoco, mujoco-mjx and numpy, the backend and x64;
+- what the caller names as closed over (``key``: the config sections, the model's digest);
+- the arguments' tree structures, shapes and dtypes.  Objects held in a structure (MJX
+  keeps a model's static arrays there) are compared by type only: their content must be
+  in ``key`` (``model_digest``).
+
+An unreadable entry is traced again and replaced.  Entries are a few hundred kB each and
+are never pruned (as JAX's own cache): delete the directory to reclaim them.  They hold a
+pickled pytree structure, so share a cache directory only as you would share the code.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import pickle
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+SUBDIR = "traced"
+"""The entries' directory, inside the compilation cache's."""
+
+
+def cached_jit(
+    fn: Callable[..., Any], name: str, key: Any, directory: str | Path | None = None
+) -> Callable[..., Any]:
+    """``jax.jit(fn)`` whose traced program is kept on disk (module docstring).
+
+    fn: a pure function of pytrees of arrays (no static arguments).  name: the entry's
+    file-name prefix.  key: JSON-able, everything ``fn`` closes over that is not in
+    quadstep's source (config values, a model digest).  directory: where the entries go
+    (default: ``traced/`` in the compilation cache's directory, read at each call; none
+    when that cache is off).  Returns a function of the same arguments; each new set of
+    argument shapes is looked up (or traced and saved) once per process.
+    """
+    import jax
+
+    plain = jax.jit(fn)
+    loaded: dict[Any, tuple[Any, Any]] = {}
+
+    def call(*args: Any) -> Any:
+        cache = jax.config.values.get("jax_compilation_cache_dir")
+        root = Path(directory) if directory is not None else Path(cache) / SUBDIR if cache else None
+        if root is None:
+            return plain(*args)
+        leaves, in_tree = jax.tree.flatten(args)
+        avals = tuple((tuple(x.shape), str(x.dtype), bool(x.weak_type)) for x in map(jax.typeof, leaves))
+        if (in_tree, avals) not in loaded:
+            digest = _digest(name, key, in_tree, avals)
+            path = root / f"{name}-{digest}.bin"
+            loaded[in_tree, avals] = _load_or_trace(path, fn, in_tree, leaves)
+        run, out_tree = loaded[in_tree, avals]
+        return jax.tree.unflatten(out_tree, run(*leaves))
+
+    return call
+
+
+def model_digest(model: Any) -> str:
+    """sha256 of a compiled ``mujoco.MjModel`` (its binary form): every field MJX reads."""
+    import mujoco
+    import numpy as np
+
+    buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
+
+
+@functools.cache
+def _environment() -> str:
+    """The digest of quadstep's source and of the versions and settings a trace depends on."""
+    import importlib.metadata as md
+
+    import jax
+
+    h = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    for f in sorted(package.rglob("*.py")):
+        h.update(str(f.relative_to(package)).encode() + b"\0" + f.read_bytes() + b"\0")
+    for dist in ("jax", "jaxlib", "mujoco-mjx", "numpy"):
+        h.update(f"{dist}={md.version(dist)};".encode())
+    import mujoco
+
+    h.update(
+        f"mujoco={mujoco.__version__};{jax.default_backend()};{jax.config.values['jax_enable_x64']}".encode()
+    )
+    return h.hexdigest()
+
+
+def _digest(name: str, key: Any, in_tree: Any, avals: tuple) -> str:
+    # a structure's static data prints as "<... object at 0x...>" (MJX keeps the model's
+    # static arrays so): the address differs every process, and the content is the key's
+    structure = re.sub(r" at 0x[0-9a-fA-F]+", "", str(in_tree))
+    text = json.dumps([name, key, structure, avals, _environment()], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _load_or_trace(path: Path, fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any]:
+    """(jitted call of the flat leaves, the output's tree structure), from path when it
+    holds a readable entry, else traced now and saved there (best effort: a cache that
+    cannot be written only costs the next process the trace)."""
+    import jax
+
+    try:
+        exp_bytes, out_tree = pickle.loads(path.read_bytes())
+        exported = jax.export.deserialize(bytearray(exp_bytes))
+    except Exception:  # absent, truncated, or written by another version: trace it again
+        out_tree = None
+
+        def flat(*xs: Any) -> list[Any]:
+            nonlocal out_tree
+            out = fn(*jax.tree.unflatten(in_tree, xs))
+            out_leaves, out_tree = jax.tree.flatten(out)
+            return out_leaves
+
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+        try:
+            from quadstep.runs import atomic
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic.atomic_write_bytes(path, pickle.dumps((bytes(exported.serialize()), out_tree)))
+        except OSError:
+            pass
+    return jax.jit(exported.call), out_tree
