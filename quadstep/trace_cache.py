@@ -8,8 +8,8 @@ every ``quadstep.evaluate`` and every resume.  ``cached_jit`` keeps the lowered 
 same code, versions, model, settings and argument shapes loads it (well under a second)
 and the compilation cache then finds its executable.
 
-Off (a plain ``jax.jit``) wherever the compilation cache is off: ``--cache-dir ''``, and
-multi-process runs (``devices.enable_compilation_cache``).  An entry is keyed by a digest
+Not saved wherever the compilation cache is off: ``--cache-dir ''``, and multi-process
+runs (``devices.enable_compilation_cache``).  An entry is keyed by a digest
 of everything the trace depends on, so a stale one is never used:
 
 - quadstep's own source (every ``.py`` file of the package), so any edit misses;
@@ -50,22 +50,22 @@ def cached_jit(
     (default: ``traced/`` in the compilation cache's directory, read at each call; none
     when that cache is off).  Returns a function of the same arguments; each new set of
     argument shapes is looked up (or traced and saved) once per process.
+
+    Without a directory the program is still exported and run from its export, only not
+    saved: XLA can round a few float32 results differently for an exported program than
+    for the same function jitted directly, so the results never depend on the cache.
     """
     import jax
 
-    plain = jax.jit(fn)
     loaded: dict[Any, tuple[Any, Any]] = {}
 
     def call(*args: Any) -> Any:
         cache = jax.config.values.get("jax_compilation_cache_dir")
         root = Path(directory) if directory is not None else Path(cache) / SUBDIR if cache else None
-        if root is None:
-            return plain(*args)
         leaves, in_tree = jax.tree.flatten(args)
         avals = tuple((tuple(x.shape), str(x.dtype), bool(x.weak_type)) for x in map(jax.typeof, leaves))
         if (in_tree, avals) not in loaded:
-            digest = _digest(name, key, in_tree, avals)
-            path = root / f"{name}-{digest}.bin"
+            path = None if root is None else root / f"{name}-{_digest(name, key, in_tree, avals)}.bin"
             loaded[in_tree, avals] = _load_or_trace(path, fn, in_tree, leaves)
         run, out_tree = loaded[in_tree, avals]
         return jax.tree.unflatten(out_tree, run(*leaves))
@@ -112,13 +112,17 @@ def _digest(name: str, key: Any, in_tree: Any, avals: tuple) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
-def _load_or_trace(path: Path, fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any]:
+def _load_or_trace(
+    path: Path | None, fn: Callable[..., Any], in_tree: Any, leaves: list[Any]
+) -> tuple[Any, Any]:
     """(jitted call of the flat leaves, the output's tree structure), from path when it
-    holds a readable entry, else traced now and saved there (best effort: a cache that
-    cannot be written only costs the next process the trace)."""
+    holds a readable entry, else traced now and saved there (None: not saved; best effort:
+    a cache that cannot be written only costs the next process the trace)."""
     import jax
 
     try:
+        if path is None:
+            raise FileNotFoundError
         exp_bytes, out_tree = pickle.loads(path.read_bytes())
         exported = jax.export.deserialize(bytearray(exp_bytes))
     except Exception:  # absent, truncated, or written by another version: trace it again
@@ -132,6 +136,8 @@ def _load_or_trace(path: Path, fn: Callable[..., Any], in_tree: Any, leaves: lis
 
         exported = jax.export.export(jax.jit(flat))(*leaves)
         try:
+            if path is None:
+                raise FileNotFoundError
             from quadstep.runs import atomic
 
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -51,12 +51,16 @@ def test_other_shapes_or_keys_trace_and_a_damaged_entry_is_replaced(tmp_path):
     np.testing.assert_array_equal(out["y"], jnp.sin(ARGS[0]) * 2.0)
 
 
-def test_without_a_compilation_cache_it_is_a_plain_jit(tmp_path, monkeypatch):
+def test_without_a_compilation_cache_nothing_is_saved_and_the_result_is_the_same(tmp_path, monkeypatch):
     fn, traces = _counted()
+    cached = trace_cache.cached_jit(fn, "t", {}, tmp_path)(*ARGS)
     monkeypatch.setitem(jax.config.values, "jax_compilation_cache_dir", None)
     call = trace_cache.cached_jit(fn, "t", {}, None)
-    call(*ARGS), call(*ARGS)
-    assert len(traces) == 1 and not list(tmp_path.iterdir())
+    out = call(*ARGS)
+    call(*ARGS)
+    assert len(traces) == 2 and len(list(tmp_path.iterdir())) == 1  # traced once here, not saved
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(cached), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_a_new_analyser_loads_the_analysis_rollout_and_matches(
