@@ -13,7 +13,7 @@ runs (``devices.enable_compilation_cache``).  An entry is keyed by a digest
 of everything the trace depends on, so a stale one is never used:
 
 - quadstep's own source (every ``.py`` file of the package), so any edit misses;
-- the versions of jax, jaxlib, mujoco, mujoco-mjx and numpy, the backend and x64;
+- the package versions a run records (``rundir.versions``), the backend and x64;
 - what the caller names as closed over (``key``: the config sections, the model's digest);
 - the arguments' tree structures, shapes and dtypes.  Objects held in a structure (MJX
   keeps a model's static arrays there) are compared by type only: their content must be
@@ -86,21 +86,16 @@ def model_digest(model: Any) -> str:
 @functools.cache
 def _environment() -> str:
     """The digest of quadstep's source and of the versions and settings a trace depends on."""
-    import importlib.metadata as md
-
     import jax
+
+    from quadstep.runs import rundir
 
     h = hashlib.sha256()
     package = Path(__file__).resolve().parent
     for f in sorted(package.rglob("*.py")):
         h.update(str(f.relative_to(package)).encode() + b"\0" + f.read_bytes() + b"\0")
-    for dist in ("jax", "jaxlib", "mujoco-mjx", "numpy"):
-        h.update(f"{dist}={md.version(dist)};".encode())
-    import mujoco
-
-    h.update(
-        f"mujoco={mujoco.__version__};{jax.default_backend()};{jax.config.values['jax_enable_x64']}".encode()
-    )
+    versions = json.dumps(rundir.versions(), sort_keys=True)  # the versions a run records
+    h.update(f"{versions};{jax.default_backend()};{jax.config.values['jax_enable_x64']}".encode())
     return h.hexdigest()
 
 

@@ -117,8 +117,9 @@ def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"quadstep": __version__, "python": platform.python_version()}
-    # mujoco-core provides ``import mujoco`` where the mujoco distribution is not installed
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax", "numpy"):
+    # mujoco-core provides ``import mujoco`` where the mujoco distribution is not installed;
+    # numpy is recorded, not checked on resume (checkpoint.VERSION_KEYS: the one list)
+    for pkg in (*(k for k in checkpoint.VERSION_KEYS if k != "quadstep"), "numpy"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
