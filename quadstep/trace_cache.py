@@ -129,7 +129,13 @@ def _load_or_trace(
             out_leaves, out_tree = jax.tree.flatten(out)
             return out_leaves
 
-        exported = jax.export.export(jax.jit(flat))(*leaves)
+        try:
+            exported = jax.export.export(jax.jit(flat))(*leaves)
+        except Exception:  # a program jax.export cannot serialise (a custom call it does not
+            # list as stable, as some GPU kernels): jitted as it is, every process traces it
+            run = jax.jit(flat)
+            run.trace(*leaves)  # its output structure
+            return run, out_tree
         try:
             if path is None:
                 raise FileNotFoundError

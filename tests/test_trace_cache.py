@@ -63,6 +63,18 @@ def test_without_a_compilation_cache_nothing_is_saved_and_the_result_is_the_same
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_program_export_refuses_is_jitted_as_it_is(tmp_path, monkeypatch):
+    def refuse(*a, **k):
+        raise ValueError("a custom call that is not stable")
+
+    monkeypatch.setattr(jax.export, "export", refuse)
+    fn, traces = _counted()
+    out = trace_cache.cached_jit(fn, "t", {}, tmp_path)(*ARGS)
+    assert not list(tmp_path.iterdir())
+    np.testing.assert_array_equal(out["y"], jnp.sin(ARGS[0]) * 2.0)
+    assert out["n"][1].tolist() == [1, 2, 3]
+
+
 def test_a_new_analyser_loads_the_analysis_rollout_and_matches(
     tiny_analyser, tiny_world, tiny_cfg, monkeypatch
 ):
