@@ -110,39 +110,79 @@ def _digest(name: str, key: Any, in_tree: Any, avals: tuple) -> str:
 def _load_or_trace(
     path: Path | None, fn: Callable[..., Any], in_tree: Any, leaves: list[Any]
 ) -> tuple[Any, Any]:
-    """(jitted call of the flat leaves, the output's tree structure), from path when it
-    holds a readable entry, else traced now and saved there (None: not saved; best effort:
-    a cache that cannot be written only costs the next process the trace)."""
+    """(jitted call of the flat leaves, the output's tree structure): the entry at path
+    when it is readable, else traced now and saved there (path None: not saved)."""
+    import jax
+
+    entry = None if path is None else _load(path)
+    if entry is None:
+        entry = _trace(fn, in_tree, leaves)
+        if entry is None:  # a program jax.export cannot serialise (a custom call it does
+            # not list as stable, as some GPU kernels): jitted as it is, traced every process
+            return _jit_unexported(fn, in_tree, leaves)
+        if path is not None:
+            _save(path, *entry)
+    exported, out_tree = entry
+    return jax.jit(exported.call), out_tree
+
+
+def _load(path: Path) -> tuple[Any, Any] | None:
+    """(jax.export.Exported, output tree structure) saved at path; None when it is absent,
+    truncated, or written by another version (then it is traced again and replaced)."""
     import jax
 
     try:
-        if path is None:
-            raise FileNotFoundError
         exp_bytes, out_tree = pickle.loads(path.read_bytes())
-        exported = jax.export.deserialize(bytearray(exp_bytes))
-    except Exception:  # absent, truncated, or written by another version: trace it again
-        out_tree = None
+        return jax.export.deserialize(bytearray(exp_bytes)), out_tree
+    except Exception:
+        return None
 
-        def flat(*xs: Any) -> list[Any]:
-            nonlocal out_tree
-            out = fn(*jax.tree.unflatten(in_tree, xs))
-            out_leaves, out_tree = jax.tree.flatten(out)
-            return out_leaves
 
-        try:
-            exported = jax.export.export(jax.jit(flat))(*leaves)
-        except Exception:  # a program jax.export cannot serialise (a custom call it does not
-            # list as stable, as some GPU kernels): jitted as it is, every process traces it
-            run = jax.jit(flat)
-            run.trace(*leaves)  # its output structure
-            return run, out_tree
-        try:
-            if path is None:
-                raise FileNotFoundError
-            from quadstep.runs import atomic
+def _flat(fn: Callable[..., Any], in_tree: Any) -> tuple[Callable[..., list[Any]], list[Any]]:
+    """fn as a function of flat leaves returning flat leaves, and a one-item list that
+    holds the output's tree structure once it has been traced."""
+    import jax
 
-            path.parent.mkdir(parents=True, exist_ok=True)
-            atomic.atomic_write_bytes(path, pickle.dumps((bytes(exported.serialize()), out_tree)))
-        except OSError:
-            pass
-    return jax.jit(exported.call), out_tree
+    out_tree: list[Any] = [None]
+
+    def flat(*xs: Any) -> list[Any]:
+        out_leaves, out_tree[0] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
+        return out_leaves
+
+    return flat, out_tree
+
+
+def _trace(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any] | None:
+    """(jax.export.Exported, output tree structure) of fn at these leaves' shapes; None
+    when jax.export refuses the program."""
+    import jax
+
+    flat, out_tree = _flat(fn, in_tree)
+    try:
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+    except Exception:
+        return None
+    return exported, out_tree[0]
+
+
+def _jit_unexported(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any]:
+    """(jax.jit of fn over flat leaves, output tree structure), traced once for the latter."""
+    import jax
+
+    flat, out_tree = _flat(fn, in_tree)
+    run = jax.jit(flat)
+    run.trace(*leaves)
+    return run, out_tree[0]
+
+
+def _save(path: Path, exported: Any, out_tree: Any) -> None:
+    """Best effort: a cache that cannot be written (or an entry that cannot be serialised)
+    only costs the next process the trace."""
+    from quadstep.runs import atomic
+
+    try:
+        data = pickle.dumps((bytes(exported.serialize()), out_tree))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic.atomic_write_bytes(path, data)
+    except Exception:
+        pass

@@ -19,6 +19,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
+TINY = {
+    "ga.generations_per_call": 2,
+    "ga.elites": 2,
+    "rollout.n_starts": 2,
+    "rollout.episode_seconds": 1.0,
+    "success.heldout_starts": 4,
+    # the end's champion choice runs each candidate from these starts in MJX (unoptimised
+    # here): 8 rather than 32 a quarter of the analysis batch, in every tiny run
+    "ga.champion_starts": 8,
+    "ga.confirm_starts": 8,
+}
+"""The tiny runs' settings (with a population of 8): tiny_cfg and the CLI tests' runs share
+them, so the session's compilation cache compiles each of their programs once."""
+TINY_SETS = [arg for k, v in TINY.items() for arg in ("--set", f"{k}={v}")]
+"""TINY as the CLI's ``--set`` arguments."""
+
 
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
@@ -47,18 +63,7 @@ def _compilation_cache(cache_dir):
 def tiny_cfg():
     from quadstep.core import config
 
-    return config.replace(
-        config.default_config(),
-        {
-            "ga.population": 8,
-            "ga.generations": 4,
-            "ga.generations_per_call": 2,
-            "ga.elites": 2,
-            "rollout.n_starts": 2,
-            "rollout.episode_seconds": 1.0,
-            "success.heldout_starts": 4,
-        },
-    )
+    return config.replace(config.default_config(), {"ga.population": 8, "ga.generations": 4, **TINY})
 
 
 @pytest.fixture(scope="session")
@@ -97,16 +102,7 @@ def tiny_analyser(tiny_world, tiny_cfg):
     return analysis.Analyser(tiny_world, tiny_cfg, n=4)
 
 
-TINY_TRAIN = [
-    "--population", "8",
-    "--generations", "3",
-    "--set", "ga.generations_per_call=2",
-    "--set", "ga.elites=2",
-    "--set", "rollout.n_starts=2",
-    "--set", "rollout.episode_seconds=1.0",
-    "--set", "success.heldout_starts=4",
-    "--seed", "3",
-]  # fmt: skip
+TINY_TRAIN = ["--population", "8", "--generations", "3", *TINY_SETS, "--seed", "3"]
 """The train CLI's tiny run (tiny_cfg's shapes; test_train_cli uses the same, so the
 session's compilation cache compiles its generation block once)."""
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import pytest
-from conftest import TINY_TRAIN
+from conftest import TINY_SETS, TINY_TRAIN
 
 import quadstep.train as train  # the command line under test
 from quadstep.core import config, world
@@ -30,11 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TINY = [
     "--population", "8",
     "--generations", "4",
-    "--set", "ga.generations_per_call=2",
-    "--set", "ga.elites=2",
-    "--set", "rollout.n_starts=2",
-    "--set", "rollout.episode_seconds=1.0",
-    "--set", "success.heldout_starts=4",
+    *TINY_SETS,
     "--cache-dir", "",
 ]  # fmt: skip
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_TRAIN, run_cli
+from conftest import TINY_SETS, TINY_TRAIN, run_cli
 
 from quadstep import distributed
 
@@ -210,8 +210,7 @@ def test_two_mjx_processes_compute_the_generations_of_one_process_with_two_devic
         state, m = ev.block(mx, state, jnp.int32(ev.cfg.ga.generations))
         blocks.append(jax.device_get(m))
     args = [
-        "--population", "8", "--generations", "4", "--set", "ga.generations_per_call=2", "--set", "ga.elites=2",
-        "--set", "rollout.n_starts=2", "--set", "rollout.episode_seconds=1.0", "--set", "success.heldout_starts=4",
+        "--population", "8", "--generations", "4", *TINY_SETS,
         "--seed", "0", "--engine", "mjx", "--no-video", "--no-plots", "-q", "--out", str(tmp_path / "two"),
     ]  # fmt: skip
     two = _wait(_launch([args, args], cache_dir))

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_SETS
 
 from quadstep._mjx import mjx
 from quadstep.core import ann, evolve
@@ -310,11 +311,7 @@ def tiny(generations: int) -> list[str]:
         "--no-until-success",
         "--population", "8",
         "--generations", str(generations),
-        "--set", "ga.generations_per_call=2",
-        "--set", "ga.elites=2",
-        "--set", "rollout.n_starts=2",
-        "--set", "rollout.episode_seconds=1.0",
-        "--set", "success.heldout_starts=4",
+        *TINY_SETS,
         "--seed", "5",
         *OPTIONS,
     ]  # fmt: skip

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY
 
 import quadstep.train as train  # the command line under test
 from quadstep.runs import atomic, checkpoint, rundir
@@ -49,8 +50,7 @@ def finished(tiny_run, tmp_path) -> Path:
 
 def _tiny_args(run_dir: Path) -> list[str]:
     cfg = json.loads((run_dir / "config.json").read_text())
-    keep = ("ga.generations_per_call", "ga.elites", "rollout.n_starts", "rollout.episode_seconds",
-            "success.heldout_starts", "video.width", "video.height")  # fmt: skip
+    keep = (*TINY, "video.width", "video.height")
     sets = [f"{k}={json.dumps(cfg[k.split('.')[0]][k.split('.')[1]])}" for k in keep]
     return [
         "--population",

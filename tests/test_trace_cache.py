@@ -63,6 +63,22 @@ def test_without_a_compilation_cache_nothing_is_saved_and_the_result_is_the_same
         np.testing.assert_array_equal(a, b)
 
 
+def test_an_entry_that_cannot_be_written_or_serialised_only_costs_the_save(tmp_path, monkeypatch):
+    fn, traces = _counted()
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # the cache directory's place taken by a file: mkdir fails
+    out = trace_cache.cached_jit(fn, "t", {}, blocked)(*ARGS)
+
+    def unpicklable(*a, **k):
+        raise TypeError("cannot pickle this structure")
+
+    monkeypatch.setattr(trace_cache.pickle, "dumps", unpicklable)
+    again = trace_cache.cached_jit(fn, "t", {}, tmp_path / "cache")(*ARGS)
+    assert len(traces) == 2 and not (tmp_path / "cache").exists()
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(out), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_program_export_refuses_is_jitted_as_it_is(tmp_path, monkeypatch):
     def refuse(*a, **k):
         raise ValueError("a custom call that is not stable")

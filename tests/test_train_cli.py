@@ -9,16 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_SETS
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = [
     "--population", "8",
     "--generations", "3",
-    "--set", "ga.generations_per_call=2",
-    "--set", "ga.elites=2",
-    "--set", "rollout.n_starts=2",
-    "--set", "rollout.episode_seconds=1.0",
-    "--set", "success.heldout_starts=4",
+    *TINY_SETS,
 ]  # fmt: skip
 
 
