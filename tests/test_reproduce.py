@@ -80,8 +80,8 @@ def test_a_finished_seed_is_kept_extended_or_refused_by_its_config(tiny_run):
     shorter = config.replace(cfg, {"ga.generations": 1})
     with pytest.raises(RunError, match="more than the 1 asked"):
         reproduce.plan_seed(shorter, 3, run_dir, force=False)
-    with pytest.raises(RunError, match="another config .*ga.population"):
-        reproduce.plan_seed(config.default_config(), 3, run_dir, force=False)
+    with pytest.raises(RunError, match=r"another config .*ga.population: 8 != 16"):
+        reproduce.plan_seed(config.replace(cfg, {"ga.population": 16}), 3, run_dir, force=False)
 
 
 def _seed_dir(tiny_run, tmp_path, name="seed3", finished=True, **meta):
