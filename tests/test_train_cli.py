@@ -9,14 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_SETS
+from conftest import TINY_TRAIN
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = [
-    "--population", "8",
-    "--generations", "3",
-    *TINY_SETS,
-]  # fmt: skip
 
 
 def train(args, cache_dir, **kw):
@@ -28,7 +23,7 @@ def train(args, cache_dir, **kw):
     )  # fmt: skip
 
 
-# tiny_run: the session's tiny run (tests/conftest.py: these TINY settings, seed 3, a small video),
+# tiny_run: the session's tiny run (tests/conftest.py: TINY_TRAIN, a small video),
 # trained once for every test file that reads a run directory
 
 
@@ -126,6 +121,6 @@ def test_bad_input_is_one_line_exit_2_nothing_written(args, msg, tmp_path, cache
 def test_refuses_to_overwrite_a_run(tiny_run, cache_dir):
     out, _ = tiny_run
     before = (out / "metrics.csv").read_bytes()
-    p = train([*TINY, "--out", str(out)], cache_dir)
+    p = train([*TINY_TRAIN, "--out", str(out)], cache_dir)
     assert p.returncode == 2 and "already holds a run" in p.stderr
     assert (out / "metrics.csv").read_bytes() == before
