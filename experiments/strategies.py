@@ -50,7 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _cli.stop_on_signals()
+    return _cli.run_main(_main, argv, interrupted=_cli.RESUMABLE)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     from quadstep.studies import reproduction
     from quadstep.studies import strategies as st
@@ -73,11 +76,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"exported {len(st.export(out, Path(args.export)))} files to {args.export}")
     except QuadstepError as e:
         return _cli.error(e)
-    except BaseException as e:
-        if not _cli.is_stop(e):
-            raise
-        print("interrupted; run the same command again to continue", file=sys.stderr)
-        return _cli.stop_code()
     return 0
 
 

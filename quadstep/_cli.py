@@ -195,6 +195,34 @@ def stop_on_signals() -> None:
         signal.signal(sig, stop)
 
 
+RESUMABLE = "interrupted; run the same command again to continue"
+"""What a command that keeps its finished work (a study, a reproduction) says when stopped."""
+
+
+def run_main(
+    body: Callable[[list[str] | None], int],
+    argv: list[str] | None,
+    *,
+    interrupted: str = "interrupted",
+    io_hint: str = "",
+) -> int:
+    """A command's ``main``: ``stop_on_signals()`` first (a SIGTERM while jax imports stops
+    cleanly too), then ``body(argv)``'s exit code.  A stop prints ``interrupted`` and returns
+    ``stop_code()``; an OSError no layer below turned into an error line (a full disk while
+    writing the plots or the video) prints ``io_error(e, io_hint)`` and returns 1; anything
+    else is a bug and raises."""
+    stop_on_signals()
+    try:
+        return body(argv)
+    except BaseException as e:
+        if is_stop(e):  # first: an OSError that a stop caused is the stop
+            print(interrupted, file=sys.stderr)
+            return stop_code()
+        if isinstance(e, OSError):
+            return io_error(e, io_hint)
+        raise
+
+
 def is_stop(e: BaseException) -> bool:
     """Whether ``e``, caught by a command's ``main``, is a stop (``stop_on_signals``): its
     KeyboardInterrupt, or any Exception (not SystemExit) while a stop has come and not been caught.
@@ -249,6 +277,7 @@ def error(e: BaseException, flags: Mapping[str, str] | None = None) -> int:
 
 
 __all__ = [
+    "RESUMABLE",
     "SEED_MAX",
     "USAGE_EXIT",
     "ArgumentParser",
@@ -267,5 +296,6 @@ __all__ = [
     "stop_on_signals",
     "parser",
     "resolve_config",
+    "run_main",
     "seed",
 ]

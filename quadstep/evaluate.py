@@ -68,16 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _cli.stop_on_signals()
-    try:
-        return _main(argv)
-    except OSError as e:  # e.g. a full disk while writing the plots or the video
-        return _cli.io_error(e)
-    except BaseException as e:
-        if not _cli.is_stop(e):
-            raise
-        print("interrupted", file=sys.stderr)
-        return _cli.stop_code()
+    return _cli.run_main(_main, argv)
 
 
 def _main(argv: list[str] | None) -> int:

@@ -41,16 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _cli.stop_on_signals()
-    try:
-        return _main(argv)
-    except OSError as e:
-        return _cli.io_error(e, "once fixed, run the same command again to continue")
-    except BaseException as e:  # a seed's training prints how to resume; the same command resumes
-        if not _cli.is_stop(e):
-            raise
-        print("interrupted; run the same command again to continue", file=sys.stderr)
-        return _cli.stop_code()
+    # a seed's training prints how to resume; the same command resumes
+    return _cli.run_main(
+        _main, argv, interrupted=_cli.RESUMABLE, io_hint="once fixed, run the same command again to continue"
+    )
 
 
 def _main(argv: list[str] | None) -> int:

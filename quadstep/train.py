@@ -219,14 +219,9 @@ def _cluster(args: argparse.Namespace) -> distributed.Cluster | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _cli.stop_on_signals()  # first: a SIGTERM while jax imports stops cleanly too
-    try:
-        return _main(argv)
-    except BaseException as e:
-        if not _cli.is_stop(e):
-            raise
-        print("interrupted", file=sys.stderr)  # before the run was set up: nothing written
-        return _cli.stop_code()
+    # a stop once training began is handled inside (it prints how to resume); one before the
+    # run was set up prints "interrupted", nothing written
+    return _cli.run_main(_main, argv)
 
 
 def _main(argv: list[str] | None) -> int:

@@ -300,6 +300,50 @@ def test_a_stop_that_lands_in_an_extension_s_import_ends_as_a_stop_not_a_traceba
     assert (p.stdout, p.stderr) == ("rc 143\n", "interrupted\n"), (p.stdout, p.stderr)
 
 
+A_COMMAND_S_ENDINGS = """
+import errno, os, signal, time
+from quadstep import _cli
+
+
+def full_disk(argv):
+    raise OSError(errno.ENOSPC, "No space left on device", "runs/x/video.mp4")
+
+
+class Finalized:
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+
+
+def stopped_while_writing(argv):
+    Finalized()  # a stop swallowed; the write it interrupted fails
+    raise OSError(errno.EINTR, "Interrupted system call")
+
+
+def bug(argv):
+    raise ValueError("a bug")
+
+
+print("rc", _cli.run_main(full_disk, [], io_hint="free some space"))
+print("rc", _cli.run_main(stopped_while_writing, [], interrupted="stopped"))
+try:
+    _cli.run_main(bug, [])
+except ValueError:
+    print("raised")
+"""
+
+
+def test_a_command_ends_with_an_error_line_a_stop_code_or_the_bug_s_traceback():
+    """``_cli.run_main``, every command's ``main``: an OSError is one ``error:`` line and
+    exit 1; an OSError that a stop caused is the stop (143), not an I/O error; anything
+    else raises."""
+    p = subprocess.run(
+        [sys.executable, "-c", A_COMMAND_S_ENDINGS], capture_output=True, text=True, timeout=60
+    )
+    assert p.stdout == "rc 1\nrc 143\nraised\n", (p.stdout, p.stderr)
+    assert p.stderr == "error: No space left on device (runs/x/video.mp4); free some space\nstopped\n"
+
+
 # ----------------------------------------------------------------------------- the real CLI, killed and resumed
 
 

@@ -82,14 +82,7 @@ def _runs(args: argparse.Namespace) -> tuple[list[Any], list[int], list[Path]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _cli.stop_on_signals()
-    try:
-        return _main(argv)
-    except BaseException as e:
-        if not _cli.is_stop(e):
-            raise
-        print("interrupted", file=sys.stderr)
-        return _cli.stop_code()
+    return _cli.run_main(_main, argv)
 
 
 def _main(argv: list[str] | None) -> int:
