@@ -185,6 +185,8 @@ def judge_key(cfg: Config) -> tuple:
 def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
     """A champion on every height of ``HEIGHTS`` in both engines, with the failures' limits;
     for a generalist also on held-out drawn terrains inside and outside its range."""
+    import jax
+
     from quadstep.core import evolve, success
 
     n = run.cfg.success.heldout_starts
@@ -204,18 +206,22 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
         })  # fmt: skip
     out = {"heights": rows}
     if run.cfg.rollout.random_terrain:
-        for name, (lo, hi) in (
-            ("inside", (run.cfg.rollout.height_min, run.cfg.rollout.height_max)),
-            ("outside", OUTSIDE),
-        ):
-            cfg = run.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
-            held = evolve.run_starts(run.world, cfg, run.seed, "heldout")
-            both = judge.run(run.best_genome, _padded(held, judge.n))
+        ranges = {"inside": (run.cfg.rollout.height_min, run.cfg.rollout.height_max), "outside": OUTSIDE}
+        held = [
+            evolve.run_starts(run.world, run.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi}), run.seed, "heldout")
+            for lo, hi in ranges.values()
+        ]  # fmt: skip
+        # both ranges' n starts in one of the judge's batches (len(HEIGHTS) x n episodes)
+        both = judge.run(run.best_genome, _padded(jax.tree.map(lambda *a: np.concatenate(a), *held), judge.n))
+        ok_mjx, ok_nat = success.episode_success(both["mjx"][0]), success.episode_success(both["native"])
+        x = run.cfg.world.step_x, run.cfg.rollout.step_x_noise
+        for i, (name, (lo, hi)) in enumerate(ranges.items()):
+            sl = slice(i * n, (i + 1) * n)
             out[name] = {
-                "range": [lo, hi, run.cfg.world.step_x - run.cfg.rollout.step_x_noise, run.cfg.world.step_x + run.cfg.rollout.step_x_noise],
-                "mjx": float(success.episode_success(both["mjx"][0])[:n].mean()),
-                "native": float(success.episode_success(both["native"])[:n].mean()),
-            }  # fmt: skip
+                "range": [lo, hi, x[0] - x[1], x[0] + x[1]],
+                "mjx": float(ok_mjx[sl].mean()),
+                "native": float(ok_nat[sl].mean()),
+            }
     return out
 
 
