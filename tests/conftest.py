@@ -26,7 +26,7 @@ TINY = {
     "rollout.episode_seconds": 1.0,
     "success.heldout_starts": 4,
     # the end's champion choice runs each candidate from these starts in MJX (unoptimised
-    # here): 8 rather than 32 a quarter of the analysis batch, in every tiny run
+    # here): 8 rather than 32, a quarter of the analysis batch, in every tiny run
     "ga.champion_starts": 8,
     "ga.confirm_starts": 8,
 }

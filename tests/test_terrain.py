@@ -245,9 +245,8 @@ def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_analyser):
     r = generalist.cfg.rollout
     assert judged["inside"]["range"][:2] == [r.height_min, r.height_max]
     assert judged["outside"]["range"][:2] == list(study.OUTSIDE)
-    cfg = generalist.cfg.replace(
-        dict(zip(("rollout.height_min", "rollout.height_max"), study.OUTSIDE, strict=True))
-    )
+    lo, hi = study.OUTSIDE
+    cfg = generalist.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
     alone = judge.run(
         run.best_genome, study._padded(evolve.run_starts(run.world, cfg, run.seed, "heldout"), judge.n)
     )

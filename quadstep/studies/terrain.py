@@ -207,18 +207,18 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
     out = {"heights": rows}
     if run.cfg.rollout.random_terrain:
         ranges = {"inside": (run.cfg.rollout.height_min, run.cfg.rollout.height_max), "outside": OUTSIDE}
-        held = [
-            evolve.run_starts(run.world, run.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi}), run.seed, "heldout")
-            for lo, hi in ranges.values()
-        ]  # fmt: skip
+        held = []
+        for lo, hi in ranges.values():
+            cfg = run.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
+            held.append(evolve.run_starts(run.world, cfg, run.seed, "heldout"))
         # both ranges' n starts in one of the judge's batches (len(HEIGHTS) x n episodes)
         both = judge.run(run.best_genome, _padded(jax.tree.map(lambda *a: np.concatenate(a), *held), judge.n))
         ok_mjx, ok_nat = success.episode_success(both["mjx"][0]), success.episode_success(both["native"])
-        x = run.cfg.world.step_x, run.cfg.rollout.step_x_noise
+        x, dx = run.cfg.world.step_x, run.cfg.rollout.step_x_noise
         for i, (name, (lo, hi)) in enumerate(ranges.items()):
             sl = slice(i * n, (i + 1) * n)
             out[name] = {
-                "range": [lo, hi, x[0] - x[1], x[0] + x[1]],
+                "range": [lo, hi, x - dx, x + dx],
                 "mjx": float(ok_mjx[sl].mean()),
                 "native": float(ok_nat[sl].mean()),
             }
