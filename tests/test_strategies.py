@@ -72,12 +72,13 @@ def test_the_figures_over_seeds_count_a_failed_seed_as_never():
 
 
 def test_the_report_tabulates_and_plots_what_ran(tmp_path):
-    for i, t in enumerate([90.0, 150.0]):
-        d = tmp_path / "default" / f"seed{i}"
+    for name, i, t in [("default", 0, 90.0), ("default", 1, 150.0), ("paper_plain", 0, None)]:
+        d = tmp_path / name / f"seed{i}"
         d.mkdir(parents=True)
-        (d / st.OUTCOME).write_text(json.dumps(_outcome(i, t)))
+        (d / st.OUTCOME).write_text(json.dumps(_outcome(i, t, ok=t is not None, stopped=t is not None)))
     text = st.report(tmp_path, st.ARMS)
     assert "| default | defaults | 2 | 2/2 | 2/2 | 0 | 120 [90, 150] | 105–135 | 150 | 1.5 | 100 |" in text
+    assert "| paper_plain | `experiments/paper_plain.json` | 1 | 0/1 |" in text  # its base is its setting
     assert "cma_es" not in text  # nothing ran
     assert (tmp_path / "strategies.png").stat().st_size > 0
     assert json.loads((tmp_path / "strategies.json").read_text())["default"]["successes"] == 2

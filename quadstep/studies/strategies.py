@@ -84,6 +84,17 @@ ARMS = (
         {"ga.stop_rate": 0.9, "ga.confirm_starts": 96},
     ),
     Arm(
+        "candidates_16",
+        "the default, its stop's check choosing from 16 of the last generation, not 8 "
+        "(its unseen seeds sat at 26-27 of 32 for 30-65 generations)",
+        {"ga.champion_candidates": 16},
+    ),
+    Arm(
+        "population_64",
+        "the default with 64 genomes a generation, not 128 (twice the generations a budget)",
+        {"ga.population": 64},
+    ),
+    Arm(
         "paper_plain",
         "the paper's plain GA: evosax SimpleGA (no elites), 1 start, mean fitness",
         {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
@@ -147,7 +158,8 @@ ARMS = (
     ),
 )
 """The study's arms, in the table's order: the default, the GA before it, a stricter stop,
-the paper's plain GA, one ablation
+two levers on the default's time (more check candidates, a smaller population), the
+paper's plain GA, one ablation
 per change of ours that keeps the stop (the champion's validation choice cannot be
 ablated while the stop uses the same validation starts), and evosax's strategies."""
 
@@ -390,7 +402,9 @@ def table(out: Path, arms: Sequence[Arm], runs: Mapping[str, list[dict[str, Any]
             setting = {**a.updates, **chosen_setting(out, a)}
         except RunError:
             setting = a.updates
-        shown = ", ".join(f"{k}={v}" for k, v in setting.items() if k != "ga.champion_starts") or "defaults"
+        # an arm's base config is its setting when it changes nothing over it (paper_plain)
+        shown = ", ".join(f"{k}={v}" for k, v in setting.items() if k != "ga.champion_starts")
+        shown = shown or (f"`{a.base}`" if a.base else "defaults")
         lo, hi = s["median_ci95_s"]
         lines.append(
             f"| {a.name}{' *' if len(cpus) > 1 else ''} | {shown} | {s['seeds']} | {s['successes']}/{s['seeds']} | "
