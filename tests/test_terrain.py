@@ -238,20 +238,18 @@ def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_analyser):
     rows = study.judge_run(judge, run)["heights"]
     assert [r["height"] for r in rows] == list(study.HEIGHTS)
     assert all(0 <= r["mjx"] <= 1 and 0 <= r["native"] <= 1 for r in rows)
-    # a generalist's held-out terrains inside and outside its range share one batch: the
-    # second range's rates (the batch's second n episodes) are those of its starts run alone
+    # a generalist's held-out terrains inside and outside its range share one batch: each
+    # range's rates are those of its own starts run alone
     generalist = dataclasses.replace(run, cfg=run.cfg.replace({"rollout.random_terrain": True}))
     judged = study.judge_run(judge, generalist)
     r = generalist.cfg.rollout
-    assert judged["inside"]["range"][:2] == [r.height_min, r.height_max]
-    assert judged["outside"]["range"][:2] == list(study.OUTSIDE)
-    lo, hi = study.OUTSIDE
-    cfg = generalist.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
-    alone = judge.run(
-        run.best_genome, study._padded(evolve.run_starts(run.world, cfg, run.seed, "heldout"), judge.n)
-    )
-    assert judged["outside"]["mjx"] == success.episode_success(alone["mjx"][0])[:n].mean()
-    assert judged["outside"]["native"] == success.episode_success(alone["native"])[:n].mean()
+    for name, (lo, hi) in (("inside", (r.height_min, r.height_max)), ("outside", study.OUTSIDE)):
+        cfg = generalist.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
+        held = evolve.run_starts(run.world, cfg, run.seed, "heldout")
+        alone = judge.run(run.best_genome, study._padded(held, judge.n))
+        assert judged[name]["range"][:2] == [lo, hi]
+        assert judged[name]["mjx"] == success.episode_success(alone["mjx"][0])[:n].mean()
+        assert judged[name]["native"] == success.episode_success(alone["native"])[:n].mean()
 
 
 def test_optional_inputs_grow_the_network_and_read_the_ground():
