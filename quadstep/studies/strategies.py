@@ -95,6 +95,12 @@ ARMS = (
         {"ga.population": 64},
     ),
     Arm(
+        "population_64_call_10",
+        "population_64, its stop checked every 10 generations, not 5 (the default's check "
+        "per env-step: population_64's check cost 19-21 % of its runs, the default's 9-11 %)",
+        {"ga.population": 64, "ga.generations_per_call": 10},
+    ),
+    Arm(
         "paper_plain",
         "the paper's plain GA: evosax SimpleGA (no elites), 1 start, mean fitness",
         {"ga.champion_starts": 32},  # the stop needs validation starts; the GA is the paper's
