@@ -5,7 +5,7 @@ MuJoCo MJX; a whole generation is one compiled call.  The public API::
 
     import quadstep as qs
 
-    cfg = qs.default_config().replace(**{"ga.population": 64})   # a frozen qs.Config
+    cfg = qs.default_config().replace(**{"ga.population": 32})   # a frozen qs.Config
     run = qs.train(cfg, seed=0, out="runs/demo")                 # progress shown; a qs.Run
     run.summary, run.metrics, run.best_genome                     # read from the run directory
     ep = run.episode(start=0, engine="native")                    # one recorded qs.Episode

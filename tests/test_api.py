@@ -48,8 +48,8 @@ def test_the_run_and_episode_methods_are_documented_and_typed():
 
 
 def test_config_replace_takes_dotted_keys_and_errors_are_quadstep_errors():
-    cfg = qs.default_config().replace(**{"ga.population": 64})
-    assert cfg.ga.population == 64 and qs.default_config().ga.population == 128
+    cfg = qs.default_config().replace(**{"ga.population": 32})
+    assert cfg.ga.population == 32 and qs.default_config().ga.population == 64
     assert cfg.override(["ga.elites=4"]).ga.elites == 4
     with pytest.raises(qs.QuadstepError, match="Did you mean 'ga.population'"):
         cfg.replace(**{"ga.populaton": 3})

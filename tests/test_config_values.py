@@ -70,9 +70,7 @@ def test_int32_edge_and_numbers_python_reads_are_taken():
     assert config.replace(DEFAULT, {"ga.population": 64.0}).ga.population == 64
     assert config.replace(DEFAULT, {"world.goal_y": 0}).world.goal_y == 0.0
     big = config.replace(DEFAULT, {"rollout.n_starts": 2**30})
-    with pytest.raises(
-        ConfigError, match=r"ga.population=128 x rollout.n_starts=1073741824 .* <= 2147483647"
-    ):
+    with pytest.raises(ConfigError, match=r"ga.population=64 x rollout.n_starts=1073741824 .* <= 2147483647"):
         config.validate(big)
 
 

@@ -28,6 +28,16 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
             assert st.BUDGET - per_gen < cfg.ga.generations * per_gen <= st.BUDGET
     assert st.arm_config(st.arm("default")).ga.generations == config.default_config().ga.generations
     assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"
+    # the arms measured before the default's 64 genomes keep the 128 they ran with
+    assert st.arm_config(st.arm("default")).ga.population == 64
+    assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(
+        st.arm_config(st.arm("default"))
+    )
+    old = st.arm_config(st.arm("population_128"))
+    assert (old.ga.population, old.ga.generations) == (128, 90)
+    for a in st.ARMS:
+        if a.name not in ("default", "population_64", "population_64_call_10", "worst_of_8", "paper_plain"):
+            assert st.arm_config(a, (a.search or ({},))[0]).ga.population == 128, a.name
     # the ablations are of the GA they ran with, the default before 17 December
     for name in ("elitist", "no_elites", "mean_of_4", "one_start", "worst_of_8"):
         assert st.arm_config(st.arm(name)).ga.strategy == "elitist_ga", name
@@ -133,6 +143,18 @@ def test_an_arm_without_its_search_is_refused(tmp_path):
     with pytest.raises(RunError, match="--search first"):
         st.chosen_setting(tmp_path, st.arm("cma_es"))
     assert st.chosen_setting(tmp_path, st.arm("default")) == {}
+
+
+def test_a_finished_run_of_another_config_is_refused_not_kept(tmp_path):
+    """An arm whose setting changed since its runs (the default, 18 December) must not
+    count them as its own: the study names the directory to move, trains nothing."""
+    run_dir = tmp_path / "default" / "seed0"
+    run_dir.mkdir(parents=True)
+    config.save(st.arm_config(st.arm("population_128")), run_dir.parent / "config.json")
+    (run_dir / st.OUTCOME).write_text(json.dumps({"seed": 0}))
+    with pytest.raises(RunError, match="another config than arm default's today; move"):
+        st.train_one(st.arm_config(st.arm("default")), 0, run_dir)
+    assert json.loads((run_dir / st.OUTCOME).read_text()) == {"seed": 0}
 
 
 def test_the_command_has_help():

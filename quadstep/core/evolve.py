@@ -82,8 +82,11 @@ class GAConfig:
     """
 
     strategy: str = "averaging_ga"
-    population: int = 128
-    generations: int = 90
+    # 64 genomes and 180 generations (the budget of 128 x 90): on the unseen seeds 211-219
+    # it reached a validated gait on 9 of 9 in a median 262 s, 128 on 8 of 9 in 540 s
+    # (docs/strategies.md, "population_64 beside the default")
+    population: int = 64
+    generations: int = 180
     elites: int = 8
     tournament: int = 3
     crossover_rate: float = 0.5

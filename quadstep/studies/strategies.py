@@ -3,7 +3,7 @@
 Every run of the study is ``python -m quadstep.train`` with ``ga.until_success`` on, one
 subprocess each (its clock starts with the command, compile and imports included; the
 persistent compilation cache is the user's, warm after an arm's first run), and the same
-budget of env-steps (``BUDGET``: the default config's 90 generations of 128 genomes x 4
+budget of env-steps (``BUDGET``: the default config's 180 generations of 64 genomes x 4
 starts x 1,500 steps), so an arm's ``ga.generations`` is that budget over its own
 population x starts x steps.  A run's outcome:
 
@@ -43,8 +43,13 @@ from quadstep.runs import rundir
 if TYPE_CHECKING:
     from quadstep.core.config import Config
 
-BUDGET = 90 * 128 * 4 * 1500
-"""Env-steps a run may take: the default config's (90 generations, 128 x 4 episodes of 1,500 steps)."""
+BUDGET = 180 * 64 * 4 * 1500
+"""Env-steps a run may take: the default config's (180 generations, 64 x 4 episodes of 1,500
+steps; the same as the 90 generations of 128 of the default before 18 December)."""
+
+P128 = {"ga.population": 128}
+"""The population of every arm measured before the default became 64 genomes (18 December
+2026): pinned, so that each arm stays the setting its records ran (``<arm>/config.json``)."""
 
 OUTCOME = "outcome.json"
 
@@ -70,28 +75,36 @@ ARMS = (
     Arm(
         "default",
         "quadstep's default: the averaging GA (elites ranked by the mean of all their scores), "
-        "8 elites, worst of 4 starts, validation choice",
+        "64 genomes, 8 elites, worst of 4 starts, validation choice",
+    ),
+    Arm(
+        "population_128",
+        "the default until 18 December 2026: the averaging GA with 128 genomes a generation "
+        "(90 generations a budget); the records of that time call it default",
+        P128,
     ),
     Arm(
         "elitist",
-        "the default until 17 December 2026: the elitist GA, its elites ranked by their newest score",
-        {"ga.strategy": "elitist_ga"},
+        "the default until 17 December 2026: the elitist GA, its elites ranked by their newest "
+        "score, 128 genomes",
+        {**P128, "ga.strategy": "elitist_ga"},
     ),
     Arm(
         "strict_stop",
-        "the default, stopping at 29 of 32 validation and then 87 of 96 confirmation starts "
+        "population_128, stopping at 29 of 32 validation and then 87 of 96 confirmation starts "
         "(a false stop at most 1.1 % a check, binomially, against 4.2 %)",
-        {"ga.stop_rate": 0.9, "ga.confirm_starts": 96},
+        {**P128, "ga.stop_rate": 0.9, "ga.confirm_starts": 96},
     ),
     Arm(
         "candidates_16",
-        "the default, its stop's check choosing from 16 of the last generation, not 8 "
+        "population_128, its stop's check choosing from 16 of the last generation, not 8 "
         "(its unseen seeds sat at 26-27 of 32 for 30-65 generations)",
-        {"ga.champion_candidates": 16},
+        {**P128, "ga.champion_candidates": 16},
     ),
     Arm(
         "population_64",
-        "the default with 64 genomes a generation, not 128 (twice the generations a budget)",
+        "population_128 with 64 genomes a generation (twice the generations a budget): the "
+        "arm that chose the default of 18 December, now the same config",
         {"ga.population": 64},
     ),
     Arm(
@@ -109,17 +122,17 @@ ARMS = (
     Arm(
         "no_elites",
         "ablation: the elitist GA without elites (ga.elites=0)",
-        {"ga.strategy": "elitist_ga", "ga.elites": 0},
+        {**P128, "ga.strategy": "elitist_ga", "ga.elites": 0},
     ),
     Arm(
         "mean_of_4",
         "ablation: the elitist GA scored by the mean of its 4 starts, not the worst",
-        {"ga.strategy": "elitist_ga", "rollout.aggregate": "mean"},
+        {**P128, "ga.strategy": "elitist_ga", "rollout.aggregate": "mean"},
     ),
     Arm(
         "one_start",
         "ablation: the elitist GA scored from 1 start a generation (4 x the generations)",
-        {"ga.strategy": "elitist_ga", "rollout.n_starts": 1},
+        {**P128, "ga.strategy": "elitist_ga", "rollout.n_starts": 1},
     ),
     Arm(
         "worst_of_8",
@@ -129,19 +142,19 @@ ARMS = (
     Arm(
         "cma_es",
         "CMA-ES (evosax), worst of 4 starts",
-        {"ga.strategy": "cma_es"},
+        {**P128, "ga.strategy": "cma_es"},
         search=({"ga.mutation_std": 0.03}, {"ga.mutation_std": 0.1}),
     ),
     Arm(
         "sep_cma_es",
         "Sep-CMA-ES (evosax), worst of 4 starts",
-        {"ga.strategy": "sep_cma_es"},
+        {**P128, "ga.strategy": "sep_cma_es"},
         search=({"ga.mutation_std": 0.03}, {"ga.mutation_std": 0.1}),
     ),
     Arm(
         "open_es",
         "OpenAI-ES (evosax) with optax Adam, worst of 4 starts",
-        {"ga.strategy": "open_es"},
+        {**P128, "ga.strategy": "open_es"},
         search=(
             {"ga.mutation_std": 0.05, "ga.learning_rate": 0.01},
             {"ga.mutation_std": 0.05, "ga.learning_rate": 0.03},
@@ -150,24 +163,26 @@ ARMS = (
     Arm(
         "snes",
         "SNES (evosax), worst of 4 starts",
-        {"ga.strategy": "snes"},
+        {**P128, "ga.strategy": "snes"},
         search=({"ga.mutation_std": 0.05}, {"ga.mutation_std": 0.15}),
     ),
     Arm(
         "pgpe",
         "PGPE (evosax) with ClipUp, worst of 4 starts",
-        {"ga.strategy": "pgpe"},
+        {**P128, "ga.strategy": "pgpe"},
         search=(
             {"ga.mutation_std": 0.05, "ga.learning_rate": 0.01},
             {"ga.mutation_std": 0.1, "ga.learning_rate": 0.02},
         ),
     ),
 )
-"""The study's arms, in the table's order: the default, the GA before it, a stricter stop,
-two levers on the default's time (more check candidates, a smaller population), the
-paper's plain GA, one ablation
+"""The study's arms, in the table's order: the default, the default before it (128 genomes),
+the GA before that, a stricter stop, two levers on the time of population_128 (more check
+candidates, a smaller population: the one adopted), the paper's plain GA, one ablation
 per change of ours that keeps the stop (the champion's validation choice cannot be
-ablated while the stop uses the same validation starts), and evosax's strategies."""
+ablated while the stop uses the same validation starts), and evosax's strategies.  Every
+arm but the default, population_64 (now the same config) and paper_plain (its own JSON)
+keeps the 128 genomes it was measured with (``P128``); worst_of_8 had 64 already."""
 
 
 def arm(name: str) -> Arm:
@@ -197,12 +212,17 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
     from quadstep.core import config as config_mod
 
     run_dir = Path(run_dir)
+    cfg_file = run_dir.parent / "config.json"
+    # before a finished run is kept: an arm whose setting changed (the default of 18
+    # December) must not count the old setting's runs as its own
+    if cfg_file.is_file() and config_mod.to_dict(config_mod.load(cfg_file)) != config_mod.to_dict(cfg):
+        raise RunError(
+            f"{cfg_file} holds another config than arm {run_dir.parent.name}'s today; "
+            f"move {run_dir.parent} away (or name another --out)"
+        )
     if (run_dir / OUTCOME).is_file():
         return json.loads((run_dir / OUTCOME).read_text())
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    cfg_file = run_dir.parent / "config.json"
-    if cfg_file.is_file() and config_mod.to_dict(config_mod.load(cfg_file)) != config_mod.to_dict(cfg):
-        raise RunError(f"{cfg_file} holds another config than this arm's; move {run_dir.parent} away")
     config_mod.save(cfg, cfg_file)
     cmd = [sys.executable, "-m", "quadstep.train", "--config", str(cfg_file), "--seed", str(seed),
            "--out", str(run_dir), "--overwrite", "--no-video", "--no-plots", "-q"]  # fmt: skip
