@@ -151,6 +151,37 @@ def test_the_check_runs_each_genome_once(tiny_world, tiny_cfg, tiny_evolver):
     assert not until_success.reached(cfg, rate) or rate >= cfg.success.rate
 
 
+def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
+    """ga.check_first_starts: a candidate run from all the validation starts gets the rate it
+    gets from all at once, bit for bit (an episode does not depend on its batch); one left
+    after the first starts could not have reached ga.stop_rate, and shows its rate from them."""
+    from quadstep.core import ann, native_rollout, success
+    from quadstep.core import world as world_mod
+
+    easy = {"world.step_x": 0.31, "world.goal_x": 0.9, "world.step_height_ratio": 0.05}
+    cfg = config.default_config().replace(
+        {**easy, "rollout.episode_seconds": 6.0, "ga.champion_starts": 8, "ga.champion_candidates": 8,
+         "success.rate": 0.25, "ga.stop_rate": 0.625, "ga.check_first_starts": 4}
+    )  # fmt: skip
+    w = world_mod.load(cfg.world)
+    rng = np.random.default_rng(0)
+    mean = np.asarray(ann.prior_mean(cfg.ann), np.float32)
+    genomes = np.stack(
+        [mean + s * rng.standard_normal(mean.shape).astype(np.float32) for s in [0] + [0.3] * 8]
+    )
+    check = until_success.SuccessCheck(w, cfg, seed=1)
+    assert (check.first, check.need) == (4, 5)  # 5 of 8 reach 0.625: 1 of the first 4 at least
+    got = check._validation(list(genomes))
+    whole = native_rollout.NativeRollout(w, cfg, 9, 8).run(genomes, check.starts)
+    ok = success.episode_success(whole)  # (9, 8): every candidate from every start at once
+    alive = ok[:, :4].sum(axis=1) >= 1
+    assert 0 < alive.sum() < 9, f"{alive.sum()} of 9 candidates can pass: the test needs some of each"
+    assert list(check.rest_engines) == [int(alive.sum())]
+    np.testing.assert_array_equal(got[alive], ok[alive].mean(axis=1))
+    np.testing.assert_array_equal(got[~alive], ok[~alive, :4].mean(axis=1))
+    assert list(until_success.reached(cfg, got)) == list(until_success.reached(cfg, ok.mean(axis=1)))
+
+
 def test_stopped_reads_the_last_row():
     cfg = config.default_config()
     assert until_success.stopped(cfg, [{"validation_success": float("nan")}, {"validation_success": 0.9}])

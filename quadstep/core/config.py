@@ -247,10 +247,10 @@ def load(path: str | Path) -> Config:
     return from_dict(d)
 
 
-ADDED_LATER = {"ga.until_success": False, "ga.confirm_starts": 0}
+ADDED_LATER = {"ga.until_success": False, "ga.confirm_starts": 0, "ga.check_first_starts": 0}
 """Fields added after runs were first saved, with the value that means what a run's
-config.json without them ran (every generation; no confirmation starts): ``load_saved``
-fills them in."""
+config.json without them ran (every generation; no confirmation starts; every validation
+start at once): ``load_saved`` fills them in."""
 
 
 def load_saved(path: str | Path) -> Config:
@@ -366,8 +366,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"unknown strategy {ga.strategy!r}.{hint} Valid: {', '.join(STRATEGIES)}")
     if cfg.success.heldout_starts < 1 or not 0 < cfg.success.rate <= 1:
         raise ConfigError("success.heldout_starts must be >= 1 and success.rate in (0, 1]")
-    if cfg.ga.champion_candidates < 0 or cfg.ga.champion_starts < 0 or cfg.ga.confirm_starts < 0:
-        raise ConfigError("ga.champion_candidates, ga.champion_starts and ga.confirm_starts must be >= 0")
+    if min(ga.champion_candidates, ga.champion_starts, ga.confirm_starts, ga.check_first_starts) < 0:
+        raise ConfigError(
+            "ga.champion_candidates, ga.champion_starts, ga.confirm_starts and ga.check_first_starts must be >= 0"
+        )
     if not cfg.success.rate <= cfg.ga.stop_rate <= 1:
         raise ConfigError(
             f"ga.stop_rate={cfg.ga.stop_rate} must be in [success.rate={cfg.success.rate}, 1]: a run "
@@ -392,10 +394,10 @@ how many follow (every generation's keys come from the seed and its index), so
 ``--resume RUN --generations N`` extends a run to N, bit for bit as if it had
 been started with N."""
 
-STOP_FIELDS = ("ga.until_success", "ga.stop_rate", "ga.confirm_starts")
+STOP_FIELDS = ("ga.until_success", "ga.stop_rate", "ga.confirm_starts", "ga.check_first_starts")
 """Config keys of the stop at success, which a resumed run may change too: they decide when
-a run ends and which candidate the end chooses, never what a generation does (the check
-only reads the state), so ``--resume RUN --no-until-success`` (or a higher
+a run ends and which candidate the end chooses (``ga.check_first_starts`` only what the
+check costs), never what a generation does (the check only reads the state), so ``--resume RUN --no-until-success`` (or a higher
 ``ga.stop_rate``) continues a run that stopped, bit for bit as a run that had not stopped
 would have gone on.  A stop is kept only if the checkpoint's rows reached both the old
 and the new bar; a stop turned on or made easier applies from the resumed generation on."""

@@ -79,6 +79,10 @@ class GAConfig:
       curse, and a second, independent set measures the one chosen without it.  The
       final choice of the champion prefers a candidate that passes both (0: no
       confirmation).
+    check_first_starts: the check runs the candidates natively from this many of the
+      validation starts first, and from the rest only those that can still reach
+      ``stop_rate`` (0, or >= ``champion_starts``: every start at once).  The same stops
+      for fewer episodes: most candidates fail too many of the first starts to pass.
     """
 
     strategy: str = "averaging_ga"
@@ -98,6 +102,7 @@ class GAConfig:
     until_success: bool = True
     stop_rate: float = 0.875
     confirm_starts: int = 32
+    check_first_starts: int = 8
 
 
 @struct.dataclass

@@ -23,8 +23,15 @@ Why each stage:
   of 32 starts about half the time, and at 26 / 26 two of the study's ten seeds stopped
   with such a gait (``docs/strategies.md``, with the replay of other rules on traced runs).
 
+- The first validation starts (``ga.check_first_starts``): a candidate that has failed
+  more of them than ``ga.stop_rate`` allows of all the validation starts cannot pass, and
+  is not run from the rest (most candidates, most blocks: the check's native episodes fell
+  to about a quarter).  The stop is the one the whole set gives, start for start: an
+  episode's outcome does not depend on the batch it runs in (``native_rollout``).
+
 A candidate's rate is the lowest of those it was run to (a stage is run only if the ones
-before it passed).  Each genome is checked once (an elite that survives blocks is not run
+before it passed); one left after the first validation starts shows its rate from them,
+below ``ga.stop_rate``.  Each genome is checked once (an elite that survives blocks is not run
 again), and its result depends only on the genome, so a resumed run stops where the
 uninterrupted one did.
 """
@@ -65,7 +72,12 @@ class SuccessCheck:
         self.confirmation = (
             evolve.run_starts(world, cfg, seed, "confirmation") if cfg.ga.confirm_starts else None
         )
-        self.engine = native_rollout.NativeRollout(world, cfg, self.n, cfg.ga.champion_starts)
+        k, first = cfg.ga.champion_starts, cfg.ga.check_first_starts
+        self.first = first if 0 < first < k else k
+        # the fewest validation successes that reach ga.stop_rate (k + 1: none does)
+        self.need = next((c for c in range(k + 1) if reached(cfg, c / k)), k + 1)
+        self.engine = native_rollout.NativeRollout(world, cfg, self.n, self.first)
+        self.rest_engines: dict[int, Any] = {}  # native, m x the other starts, built by m
         self.confirm_engine = None  # native, 1 x ga.confirm_starts, built on first use
         self.analyser = None  # MJX, built when a candidate first passes natively
         self.seen: dict[bytes, float] = {}
@@ -75,11 +87,31 @@ class SuccessCheck:
         genomes = np.asarray(genomes, np.float32)
         new = [g for g in _unique(genomes) if g.tobytes() not in self.seen]
         if new:
-            batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
-            rates = success.episode_success(self.engine.run(batch, self.starts)).mean(axis=1)
-            for g, r in zip(new, rates, strict=False):
+            for g, r in zip(new, self._validation(new), strict=True):
                 self.seen[g.tobytes()] = self._later_stages(g, float(r))
         return max(self.seen[g.tobytes()] for g in genomes)
+
+    def _validation(self, new: list[np.ndarray]) -> np.ndarray:
+        """(len(new),) native success rates from the validation starts: from the first
+        ``self.first`` of them, then from the rest for those that can still pass."""
+        k, first = self.cfg.ga.champion_starts, self.first
+        batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
+        head = _take(self.starts, slice(0, first))
+        ok = success.episode_success(self.engine.run(batch, head))[: len(new)]  # (m, first)
+        wins = ok.sum(axis=1)
+        rates = np.minimum(ok.mean(axis=1), (self.need - 1) / k)  # left after the first starts
+        alive = np.flatnonzero(wins + (k - first) >= self.need)
+        if alive.size and first < k:
+            m = alive.size
+            if m not in self.rest_engines:
+                from quadstep.core import native_rollout
+
+                self.rest_engines[m] = native_rollout.NativeRollout(self.world, self.cfg, m, k - first)
+            rest = self.rest_engines[m].run(batch[alive], _take(self.starts, slice(first, k)))
+            rates[alive] = (wins[alive] + success.episode_success(rest).sum(axis=1)) / k
+        elif alive.size:
+            rates[alive] = wins[alive] / k
+        return rates
 
     def _later_stages(self, genome: np.ndarray, rate: float) -> float:
         """The candidate's rate after the stages that follow native validation's ``rate``."""
@@ -116,6 +148,13 @@ def reached(cfg: Config, rate: Any) -> Any:
     """Whether a check rate (0-1; a float, or an array of them elementwise) stops the run:
     it reaches ``ga.stop_rate`` (NaN never does)."""
     return rate >= cfg.ga.stop_rate
+
+
+def _take(starts: Any, index: slice) -> Any:
+    """The starts ``index`` of a ``rollout.Start`` (every leaf's leading axis is its starts)."""
+    import jax
+
+    return jax.tree.map(lambda a: np.asarray(a)[index], starts)
 
 
 def _unique(genomes: np.ndarray) -> list[np.ndarray]:
