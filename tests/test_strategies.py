@@ -36,7 +36,14 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
     old = st.arm_config(st.arm("population_128"))
     assert (old.ga.population, old.ga.generations) == (128, 90)
     for a in st.ARMS:
-        if a.name not in ("default", "population_64", "population_64_call_10", "worst_of_8", "paper_plain"):
+        if a.name not in (
+            "default",
+            "population_64",
+            "population_64_call_10",
+            "check_first_8",
+            "worst_of_8",
+            "paper_plain",
+        ):
             assert st.arm_config(a, (a.search or ({},))[0]).ga.population == 128, a.name
     # the ablations are of the GA they ran with, the default before 17 December
     for name in ("elitist", "no_elites", "mean_of_4", "one_start", "worst_of_8"):

@@ -152,9 +152,9 @@ def test_the_check_runs_each_genome_once(tiny_world, tiny_cfg, tiny_evolver):
 
 
 def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
-    """ga.check_first_starts: a candidate run from all the validation starts gets the rate it
-    gets from all at once, bit for bit (an episode does not depend on its batch); one left
-    after the first starts could not have reached ga.stop_rate, and shows its rate from them."""
+    """ga.check_first_starts: every candidate runs from the first starts, and from the rest
+    only those that can still reach ga.stop_rate; a candidate's rate depends on its genome
+    only, not on the candidates checked with it (a resumed run checks what it did)."""
     from quadstep.core import ann, native_rollout, success
     from quadstep.core import world as world_mod
 
@@ -172,14 +172,26 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     check = until_success.SuccessCheck(w, cfg, seed=1)
     assert (check.first, check.need) == (4, 5)  # 5 of 8 reach 0.625: 1 of the first 4 at least
     got = check._validation(list(genomes))
-    whole = native_rollout.NativeRollout(w, cfg, 9, 8).run(genomes, check.starts)
-    ok = success.episode_success(whole)  # (9, 8): every candidate from every start at once
-    alive = ok[:, :4].sum(axis=1) >= 1
+    first = success.episode_success(
+        native_rollout.NativeRollout(w, cfg, 9, 4).run(
+            genomes, until_success._take(check.starts, slice(0, 4))
+        )
+    )  # (9, 4), as the check's first stage runs them
+    alive = first.sum(axis=1) >= 1
     assert 0 < alive.sum() < 9, f"{alive.sum()} of 9 candidates can pass: the test needs some of each"
     assert list(check.rest_engines) == [int(alive.sum())]
-    np.testing.assert_array_equal(got[alive], ok[alive].mean(axis=1))
-    np.testing.assert_array_equal(got[~alive], ok[~alive, :4].mean(axis=1))
-    assert list(until_success.reached(cfg, got)) == list(until_success.reached(cfg, ok.mean(axis=1)))
+    np.testing.assert_array_equal(got[~alive], 0.0)
+    assert not until_success.reached(cfg, got[~alive]).any()
+    # the same genomes checked with others, or alone: the same rates
+    alone = until_success.SuccessCheck(w, cfg, seed=1)
+    for i in np.flatnonzero(alive)[:2]:
+        assert alone._validation([genomes[i]])[0] == got[i]
+    np.testing.assert_array_equal(alone._validation(list(genomes[::-1]))[::-1], got)
+    # no staging: one batch of every start, the rate of all of them
+    whole = until_success.SuccessCheck(w, cfg.replace(**{"ga.check_first_starts": 0}), seed=1)
+    assert whole.first == 8 and whole.rest_engines == {}
+    ok = success.episode_success(native_rollout.NativeRollout(w, cfg, 9, 8).run(genomes, check.starts))
+    np.testing.assert_array_equal(whole._validation(list(genomes)), ok.mean(axis=1))
 
 
 def test_stopped_reads_the_last_row():

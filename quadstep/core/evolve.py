@@ -81,8 +81,10 @@ class GAConfig:
       confirmation).
     check_first_starts: the check runs the candidates natively from this many of the
       validation starts first, and from the rest only those that can still reach
-      ``stop_rate`` (0, or >= ``champion_starts``: every start at once).  The same stops
-      for fewer episodes: most candidates fail too many of the first starts to pass.
+      ``stop_rate`` (0, or >= ``champion_starts``: every start at once, the default).
+      Cheaper where most candidates fail the first starts (a check of 9 candidates on the
+      AMD EPYC: 1.3-1.4 s where none survives them, against 3.4-3.5 s at once); not the default
+      yet: measured on two seeds only (``docs/strategies.md``).
     """
 
     strategy: str = "averaging_ga"
@@ -102,7 +104,7 @@ class GAConfig:
     until_success: bool = True
     stop_rate: float = 0.875
     confirm_starts: int = 32
-    check_first_starts: int = 8
+    check_first_starts: int = 0
 
 
 @struct.dataclass

@@ -23,11 +23,14 @@ Why each stage:
   of 32 starts about half the time, and at 26 / 26 two of the study's ten seeds stopped
   with such a gait (``docs/strategies.md``, with the replay of other rules on traced runs).
 
-- The first validation starts (``ga.check_first_starts``): a candidate that has failed
-  more of them than ``ga.stop_rate`` allows of all the validation starts cannot pass, and
-  is not run from the rest (most candidates, most blocks: the check's native episodes fell
-  to about a quarter).  The stop is the one the whole set gives, start for start: an
-  episode's outcome does not depend on the batch it runs in (``native_rollout``).
+- The first validation starts (``ga.check_first_starts``, off by default): a candidate
+  that has failed more of them than ``ga.stop_rate`` allows of all the validation starts
+  cannot pass, and is not run from the rest.  The starts and the bar are those of all
+  starts at once, but not the last bits: NumPy's matmul over a batch's K starts rounds by
+  K, so an episode run in a batch of 8 starts can end otherwise than in one of 32 (98.6 %
+  of the episodes agreed on a late candidate set), and a run's stop can move by a check.
+  Each stage's batch has its starts' shape whatever the other candidates are, so a
+  genome's rate still depends only on the genome.
 
 A candidate's rate is the lowest of those it was run to (a stage is run only if the ones
 before it passed); one left after the first validation starts shows its rate from them,
