@@ -79,6 +79,8 @@ class SuccessCheck:
         self.first = first if 0 < first < k else k
         # the fewest validation successes that reach ga.stop_rate (k + 1: none does)
         self.need = next((c for c in range(k + 1) if reached(cfg, c / k)), k + 1)
+        self.head = _take(self.starts, slice(0, self.first))  # the first stage's starts
+        self.tail = _take(self.starts, slice(self.first, k))  # the rest (none unstaged)
         self.engine = native_rollout.NativeRollout(world, cfg, self.n, self.first)
         self.rest_engines: dict[int, Any] = {}  # native, m x the other starts, built by m
         self.confirm_engine = None  # native, 1 x ga.confirm_starts, built on first use
@@ -99,21 +101,22 @@ class SuccessCheck:
         ``self.first`` of them, then from the rest for those that can still pass."""
         k, first = self.cfg.ga.champion_starts, self.first
         batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
-        head = _take(self.starts, slice(0, first))
-        ok = success.episode_success(self.engine.run(batch, head))[: len(new)]  # (m, first)
+        ok = success.episode_success(self.engine.run(batch, self.head))[: len(new)]  # (m, first)
+        rates = ok.mean(axis=1)
+        if first == k:
+            return rates
         wins = ok.sum(axis=1)
-        rates = np.minimum(ok.mean(axis=1), (self.need - 1) / k)  # left after the first starts
-        alive = np.flatnonzero(wins + (k - first) >= self.need)
-        if alive.size and first < k:
+        can_pass = wins + (k - first) >= self.need
+        rates[~can_pass] = np.minimum(rates[~can_pass], (self.need - 1) / k)  # shown below the bar
+        alive = np.flatnonzero(can_pass)
+        if alive.size:
             m = alive.size
             if m not in self.rest_engines:
                 from quadstep.core import native_rollout
 
                 self.rest_engines[m] = native_rollout.NativeRollout(self.world, self.cfg, m, k - first)
-            rest = self.rest_engines[m].run(batch[alive], _take(self.starts, slice(first, k)))
+            rest = self.rest_engines[m].run(batch[alive], self.tail)
             rates[alive] = (wins[alive] + success.episode_success(rest).sum(axis=1)) / k
-        elif alive.size:
-            rates[alive] = wins[alive] / k
         return rates
 
     def _later_stages(self, genome: np.ndarray, rate: float) -> float:
