@@ -33,6 +33,8 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
     assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(
         st.arm_config(st.arm("default"))
     )
+    small = st.arm_config(st.arm("population_32"))
+    assert (small.ga.population, small.ga.generations, small.ga.generations_per_call) == (32, 360, 10)
     old = st.arm_config(st.arm("population_128"))
     assert (old.ga.population, old.ga.generations) == (128, 90)
     for a in st.ARMS:
@@ -40,6 +42,7 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
             "default",
             "population_64",
             "population_64_call_10",
+            "population_32",
             "check_first_8",
             "worst_of_8",
             "paper_plain",

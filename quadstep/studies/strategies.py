@@ -114,6 +114,12 @@ ARMS = (
         {"ga.population": 64, "ga.generations_per_call": 10},
     ),
     Arm(
+        "population_32",
+        "the default with 32 genomes a generation (twice its generations a budget), its stop "
+        "checked every 10 generations: the same env-steps between checks as the default's 5",
+        {"ga.population": 32, "ga.generations_per_call": 10},
+    ),
+    Arm(
         "check_first_8",
         "the default, its check running the candidates from the first 8 validation starts "
         "and from the other 24 only those that can still pass (ga.check_first_starts=8)",
@@ -187,9 +193,10 @@ the GA before that, a stricter stop, two levers on the time of population_128 (m
 candidates, a smaller population: the one adopted), the paper's plain GA, one ablation
 per change of ours that keeps the stop (the champion's validation choice cannot be
 ablated while the stop uses the same validation starts), and evosax's strategies.  check_first_8
-is a cheaper check of the default.  Every arm but the default, population_64 (now the same
-config), check_first_8 and paper_plain (its own JSON) keeps the 128 genomes it was measured
-with (``P128``); worst_of_8 had 64 already."""
+is a cheaper check of the default, population_32 a smaller population still.  Every arm but
+the default, population_64 (now the same config), population_32, check_first_8 and
+paper_plain (its own JSON) keeps the 128 genomes it was measured with (``P128``); worst_of_8
+had 64 already."""
 
 
 def arm(name: str) -> Arm:
