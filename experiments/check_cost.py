@@ -39,14 +39,17 @@ def candidates(run) -> list[tuple[str, list]]:
     import jax
     import numpy as np
 
-    from quadstep.core import evolve
-    from quadstep.runs import checkpoint
+    from quadstep.core import config, evolve
+    from quadstep.errors import RunError
+    from quadstep.runs import checkpoint, rundir
 
     ev = evolve.Evolver(run.world, run.cfg, seed=run.seed, engine="native")
     init = ev.init()
-    gen, path = max(checkpoint.listing(run.dir))
-    arrays, _ = checkpoint.read(path)
-    state = checkpoint.restore_state(arrays, init)
+    # the newest checkpoint, checked against the run's config, seed and versions as a resume is
+    ck = checkpoint.latest(run.dir, init, config.to_dict(run.cfg), run.seed, rundir.versions())
+    if ck is None:
+        raise RunError(f"{run.dir} has no checkpoint; name a run directory that training wrote")
+    gen, state = ck.generation, ck.state
     late, _, _ = evolve.champion_candidates(state, run.cfg.ga.champion_candidates)
     early = np.asarray(jax.device_get(init.strategy.population), np.float32)
     early = early[: 1 + run.cfg.ga.champion_candidates]
