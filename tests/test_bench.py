@@ -43,6 +43,9 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
         "MJX, 2 device(s)",
         "native, 2 threads",
         "NumPy controller and rules",
+        "physics with the controller in its threads",
+        "native, NumPy controller",
+        "native / its NumPy-controller peer",
         "native, JAX controller per step",
         "MJX / native throughput",
         "warm, in a fresh",
@@ -50,11 +53,14 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     ):
         assert text in r.stdout, r.stdout
     res = json.loads(out.read_text())
-    mj, nt, jx = res["main"][:3]
-    assert (mj["engine"], nt["engine"], jx["engine"]) == ("mjx", "native", "native, JAX controller per step")
+    mj, nt, npy, jx = res["main"][:4]
+    assert (mj["engine"], nt["engine"], npy["engine"], jx["engine"]) == (
+        "mjx", "native", "native, NumPy controller", "native, JAX controller per step"
+    )  # fmt: skip
+    assert nt["controller_s"] == 0 and _positive(nt["physics_s"]) and _positive(res["native_over_numpy"])
     for key in ("env_steps_per_s", "s_per_generation", "compile_s", "peak_bytes", "temp_bytes"):
         assert _positive(mj[key]), key
-    for row in (nt, jx):
+    for row in (npy, jx):
         assert (
             _positive(row["env_steps_per_s"])
             and _positive(row["physics_s"])

@@ -71,9 +71,7 @@ def test_training_starts_give_back_the_training_fitness(tiny_run):
     assert run.meta["engine"] == "native"  # rollout.engine="auto" on a CPU
     k = run.cfg.rollout.n_starts
     starts = evolve.run_starts(run.world, run.cfg, run.seed, "training", run.best.generation)
-    per_start = (
-        native_rollout.NativeRollout(run.world, run.cfg, 1, k).run(run.best_genome[None], starts).fitness
-    )
+    per_start = native_rollout.make(run.world, run.cfg, 1, k).run(run.best_genome[None], starts).fitness
     assert float(rollout.aggregate(run.cfg, per_start)[0]) == run.best.fitness
     assert run.summary["reevaluation"] == {**run.summary["reevaluation"], "gap": 0.0, "engine": "native"}
 

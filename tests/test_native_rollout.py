@@ -96,7 +96,7 @@ def test_the_evolver_trains_with_the_native_engine(tiny_world, tiny_cfg):
     # generation 0 scores the prior sample: the same numbers as the engine called directly
     genomes = np.asarray(ev.init().strategy.population)
     starts = jax.tree.map(np.asarray, ev.starts(0))
-    direct = native_rollout.NativeRollout(tiny_world, tiny_cfg, *genomes.shape[:1], tiny_cfg.rollout.n_starts)
+    direct = native_rollout.make(tiny_world, tiny_cfg, *genomes.shape[:1], tiny_cfg.rollout.n_starts)
     fit = rollout.aggregate(tiny_cfg, jnp.asarray(direct.run(genomes, starts).fitness))
     assert float(m.best[0]) == float(jnp.max(fit))
 

@@ -30,9 +30,11 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
     assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"
     # the arms measured before the default's 64 genomes keep the 128 they ran with
     assert st.arm_config(st.arm("default")).ga.population == 64
-    assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(
-        st.arm_config(st.arm("default"))
-    )
+    # population_64 is the default with the NumPy controller every arm before it ran with
+    numpy_default = st.arm_config(st.arm("default")).replace({"rollout.native_controller": "numpy"})
+    assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(numpy_default)
+    assert st.arm_config(st.arm("default")).rollout.native_controller == "auto"
+    assert all(st.arm_config(a).rollout.native_controller == "numpy" for a in st.ARMS if a.name != "default")
     small = st.arm_config(st.arm("population_32"))
     assert (small.ga.population, small.ga.generations, small.ga.generations_per_call) == (32, 360, 10)
     old = st.arm_config(st.arm("population_128"))

@@ -173,9 +173,7 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     assert (check.first, check.need) == (4, 5)  # 5 of 8 reach 0.625: 1 of the first 4 at least
     got = check._validation(list(genomes))
     first = success.episode_success(
-        native_rollout.NativeRollout(w, cfg, 9, 4).run(
-            genomes, until_success._take(check.starts, slice(0, 4))
-        )
+        native_rollout.make(w, cfg, 9, 4).run(genomes, until_success._take(check.starts, slice(0, 4)))
     )  # (9, 4), as the check's first stage runs them
     alive = first.sum(axis=1) >= 1
     assert 0 < alive.sum() < 9, f"{alive.sum()} of 9 candidates can pass: the test needs some of each"
@@ -190,7 +188,7 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     # no staging: one batch of every start, the rate of all of them
     whole = until_success.SuccessCheck(w, cfg.replace(**{"ga.check_first_starts": 0}), seed=1)
     assert whole.first == 8 and whole.rest_engines == {}
-    ok = success.episode_success(native_rollout.NativeRollout(w, cfg, 9, 8).run(genomes, check.starts))
+    ok = success.episode_success(native_rollout.make(w, cfg, 9, 8).run(genomes, check.starts))
     np.testing.assert_array_equal(whole._validation(list(genomes)), ok.mean(axis=1))
 
 

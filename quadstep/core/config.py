@@ -247,10 +247,15 @@ def load(path: str | Path) -> Config:
     return from_dict(d)
 
 
-ADDED_LATER = {"ga.until_success": False, "ga.confirm_starts": 0, "ga.check_first_starts": 0}
+ADDED_LATER = {
+    "ga.until_success": False,
+    "ga.confirm_starts": 0,
+    "ga.check_first_starts": 0,
+    "rollout.native_controller": "numpy",
+}
 """Fields added after runs were first saved, with the value that means what a run's
 config.json without them ran (every generation; no confirmation starts; every validation
-start at once): ``load_saved`` fills them in."""
+start at once; the native engine's controller in NumPy): ``load_saved`` fills them in."""
 
 
 def load_saved(path: str | Path) -> Config:
@@ -332,6 +337,11 @@ def validate(cfg: Config) -> None:
         cfg.ann.check()
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if cfg.rollout.native_controller == "threads" and cfg.ann.extra_inputs:
+        raise ConfigError(
+            f"rollout.native_controller='threads' runs the paper's seven ANN inputs only, not "
+            f"ann.inputs={cfg.ann.inputs!r}: set rollout.native_controller to 'auto' or 'numpy'"
+        )
     steps = cfg.rollout.episode_seconds / cfg.world.timestep
     if steps > INT_MAX:
         raise ConfigError(

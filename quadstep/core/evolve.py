@@ -475,7 +475,7 @@ class Evolver:
 
             # several processes: each runs its share of the population (``native_rollout.shard``)
             n = 1 if sharding is None else sharding.mesh.size
-            self.native = native_rollout.NativeRollout(
+            self.native = native_rollout.make(
                 world, cfg, cfg.ga.population // n, cfg.rollout.n_starts, nthread=_native_threads()
             )
             self.evaluate = native_rollout.shard(native_rollout.make_evaluate(self.native), sharding)

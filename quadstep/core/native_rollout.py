@@ -169,6 +169,17 @@ class NativeRollout:
         return pk
 
 
+def make(world: World, cfg: Config, population: int, starts: int, *, nthread: int = 0) -> Any:
+    """The native engine ``cfg.rollout.native_controller`` names, for P x K episodes a run:
+    ``native_threads.ThreadedRollout`` ("threads"; "auto" where it runs the config) or
+    ``NativeRollout`` ("numpy").  Both have ``run``, ``timing`` and ``stepped``."""
+    from quadstep.core import native_threads
+
+    if native_threads.chosen(cfg):
+        return native_threads.ThreadedRollout(world, cfg, population, starts, nthread=nthread)
+    return NativeRollout(world, cfg, population, starts, nthread=nthread)
+
+
 def put_terrain(batch: mujoco.batch.Batch, world: World, params: terrain.TerrainParams | None) -> None:
     """Set each simulation's terrain (params (nsim,) each) as per-simulation model fields
     (``terrain.model_fields``: the same fields, bit for bit, as that terrain's compiled

@@ -50,6 +50,13 @@ class RolloutConfig:
       MJX scan, the engine on accelerators), "native" (``mujoco.batch`` with the
       controller in NumPy, ``quadstep.core.native_rollout``: the faster one on CPU)
       or "auto" (native on a CPU, mjx on a GPU or TPU).
+    native_controller: where the native engine runs the controller and the episode rules
+      (``NATIVE_CONTROLLERS``): "threads" (compiled into MuJoCo's control callback, in
+      the batch's threads: ``quadstep.core.native_threads``), "numpy" (NumPy over the
+      batch between steps: ``quadstep.core.native_rollout``) or "auto" (threads, but
+      numpy for the optional ANN inputs ``ann.inputs``, which only it runs).  The same
+      equations; threads runs them in float64 (numpy in float32, as MJX), and about 1.5x
+      as fast a generation on 2 cores (``docs/performance.md``).
     random_terrain: draw every start's terrain (``quadstep.core.terrain``: the height
       ratio uniform in [height_min, height_max], the first face's x uniform in
       world.step_x +- step_x_noise) instead of the world's one; the rest of the terrain
@@ -66,6 +73,7 @@ class RolloutConfig:
     joint_noise_deg: float = 2.0
     aggregate: str = "min"
     engine: str = "auto"
+    native_controller: str = "auto"
     random_terrain: bool = False
     height_min: float = 0.1
     height_max: float = 0.45
@@ -74,6 +82,10 @@ class RolloutConfig:
     def check(self) -> None:
         if self.engine not in ENGINES:
             raise ValueError(f"rollout.engine={self.engine!r}: choose one of {', '.join(ENGINES)}")
+        if self.native_controller not in NATIVE_CONTROLLERS:
+            raise ValueError(
+                f"rollout.native_controller={self.native_controller!r}: choose one of {', '.join(NATIVE_CONTROLLERS)}"
+            )
         for name in (
             "episode_seconds", "cpg_init_scale", "yaw_noise_deg", "pos_noise", "joint_noise_deg",
             "height_min", "height_max", "step_x_noise",
@@ -102,6 +114,8 @@ class RolloutConfig:
 
 ENGINES = ("auto", "mjx", "native")
 """Values of ``rollout.engine``."""
+NATIVE_CONTROLLERS = ("auto", "threads", "numpy")
+"""Values of ``rollout.native_controller``."""
 
 
 def resolve_engine(engine: str) -> str:

@@ -47,6 +47,7 @@ from quadstep.core import cpg, evolve, rollout, terrain
 
 if TYPE_CHECKING:
     from quadstep.core.native_rollout import NativeRollout
+    from quadstep.core.native_threads import ThreadedRollout
 
 VMAPPED = ("ga.mutation_std", "ga.crossover_rate")
 """Config values a sweep's runs may differ in inside the compiled program: our GAs
@@ -101,9 +102,7 @@ class SweepEvolver:
             # one run's batch, run R times a generation: a batch of R x P x K episodes ran
             # at 161k env-steps/s against 200-213k for 512 (measured, 2 cores: its states
             # leave the caches), and each run's episodes are then its own run's batch
-            self.native = native_rollout.NativeRollout(
-                first.world, cfg, cfg.ga.population, cfg.rollout.n_starts
-            )
+            self.native = native_rollout.make(first.world, cfg, cfg.ga.population, cfg.rollout.n_starts)
             self.evaluate = native_evaluate(self.native, self.runs)
         else:
             # vmapped over runs with the rest of the generation (around its shard_map): MJX's
@@ -151,7 +150,7 @@ class SweepEvolver:
         return es, m
 
 
-def native_evaluate(engine: NativeRollout, runs: int) -> Any:
+def native_evaluate(engine: NativeRollout | ThreadedRollout, runs: int) -> Any:
     """``evaluate(mx, genomes (P, G), starts (K, ...), go) -> Summary (P, K)`` for one run, to be
     vmapped over ``runs`` runs: one ``jax.pure_callback`` (vmap_method "broadcast_all") that
     runs each run's P x K episodes in turn in ``engine``'s batch of one run (P genomes, each

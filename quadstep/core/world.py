@@ -308,8 +308,11 @@ def _build_terrain(spec: mujoco.MjSpec, cfg: WorldConfig, leg_b: float) -> float
     return float(lay.top)
 
 
-def load(cfg: WorldConfig | None = None) -> World:
-    """Build the world: parse the MJCF, build the terrain, place the goal on its top, compile."""
+def load(cfg: WorldConfig | None = None, *, nuserdata: int = 0) -> World:
+    """Build the world: parse the MJCF, build the terrain, place the goal on its top, compile.
+
+    nuserdata: slots of ``mjData.userdata`` to add (no MuJoCo computation reads them:
+    the same physics; ``quadstep.core.native_threads`` keeps each episode there)."""
     cfg = cfg or WorldConfig()
     check(cfg)
     spec = _spec(mjcf_path(cfg))
@@ -337,6 +340,8 @@ def load(cfg: WorldConfig | None = None) -> World:
     spec.option.ls_iterations = cfg.ls_iterations
     solvers = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
     spec.option.solver = solvers[cfg.solver]
+    if nuserdata:
+        spec.nuserdata = nuserdata
     if cfg.max_contacts:
         spec.add_numeric(name="max_contact_points", data=[float(cfg.max_contacts)])
     if cfg.servo_force:

@@ -48,6 +48,7 @@ from quadstep import devices
 from quadstep.perf import report
 from quadstep.perf.timing import (
     NATIVE_JAX,
+    NATIVE_NUMPY,
     machine,
     measure,
     prepare_generation,
@@ -136,6 +137,8 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
     items = [prepare_generation(world, s.cfg, s.n_devices, "mjx")]
     if s.native:
         items.append(prepare_generation(world, s.cfg, s.n_devices, "native"))
+        numpy_cfg = config_mod.replace(s.cfg, {"rollout.native_controller": "numpy"})
+        items.append(prepare_generation(world, numpy_cfg, s.n_devices, "native")._replace(name=NATIVE_NUMPY))
         items.append(prepare_native_jax(world, s.cfg, _nthread(s)))
     if s.profile:
         items.extend(prepare_physics(world, s.cfg, s.n_devices, _nthread(s)))
@@ -148,11 +151,20 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
         r = by[engine]
         label = f"MJX, {r['devices']} device(s)" if engine == "mjx" else f"native, {r['threads']} threads"
         log(report.row_line(label, r))
-        if engine == "native":
+        if engine == "native" and r["controller_s"] == 0:  # the controller inside the physics' calls
+            log(
+                f"  native split: physics with the controller in its threads {r['physics_s']:.2f} s, the rest {r['host_s']:.2f} s"
+            )
+        elif engine == "native":
             log(report.native_split_line(r, "NumPy controller and rules"))
         # a fresh process, so that the cache (not this process's memory) is what makes it warm
         r["warm_start"] = warm_start(config_mod.to_dict(s.cfg), cache_dir, r["devices"], engine)
         log(report.warm_start_line(r, r["warm_start"]))
+    if NATIVE_NUMPY in by:
+        log(report.row_line(NATIVE_NUMPY, by[NATIVE_NUMPY]))
+        log(report.native_split_line(by[NATIVE_NUMPY], "NumPy controller and rules"))
+        res["native_over_numpy"] = by["native"]["env_steps_per_s"] / by[NATIVE_NUMPY]["env_steps_per_s"]
+        log(f"native / its NumPy-controller peer: {res['native_over_numpy']:.2f}x")
     if NATIVE_JAX in by:
         log(report.row_line(NATIVE_JAX, by[NATIVE_JAX]))
         log(report.native_split_line(by[NATIVE_JAX], "JAX controller call"))

@@ -233,6 +233,9 @@ def prepare_native_jax(world: World, cfg: Config, nthread: int) -> Timed:
 
 NATIVE_JAX = "native, JAX controller per step"
 """The row of ``prepare_native_jax``."""
+NATIVE_NUMPY = "native, NumPy controller"
+"""The native training step with ``rollout.native_controller="numpy"`` (``native_rollout``),
+beside the default's controller in MuJoCo's threads (``native_threads``)."""
 
 
 def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: int) -> list[Timed]:

@@ -149,7 +149,7 @@ def final_evaluation(
         from quadstep.core import native_rollout
 
         k = cfg.rollout.n_starts
-        own_fitness = native_rollout.NativeRollout(world, cfg, 1, k).run(best.genome[None], starts).fitness[0]
+        own_fitness = native_rollout.make(world, cfg, 1, k).run(best.genome[None], starts).fitness[0]
     else:
         own_fitness = an.evaluate(best.genome, starts).summary.fitness
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own_fitness)[None])[0])

@@ -26,9 +26,12 @@ Why each stage:
 - The first validation starts (``ga.check_first_starts``, off by default): a candidate
   that has failed more of them than ``ga.stop_rate`` allows of all the validation starts
   cannot pass, and is not run from the rest.  The starts and the bar are those of all
-  starts at once, but not the last bits: NumPy's matmul over a batch's K starts rounds by
-  K, so an episode run in a batch of 8 starts can end otherwise than in one of 32 (98.6 %
-  of the episodes agreed on a late candidate set), and a run's stop can move by a check.
+  starts at once, and so are the rates, bit for bit, with the controller in MuJoCo's
+  threads (``rollout.native_controller``, ``native_threads``: each episode's arithmetic is
+  its own).  With the NumPy controller they differ in the last bits: NumPy's matmul over a
+  batch's K starts rounds by K, so an episode run in a batch of 8 starts can end otherwise
+  than in one of 32 (98.6 % of the episodes agreed on a late candidate set), and a run's
+  stop can move by a check.
   Each stage's batch has its starts' shape whatever the other candidates are, so a
   genome's rate still depends only on the genome.
 
@@ -81,7 +84,7 @@ class SuccessCheck:
         self.need = next((c for c in range(k + 1) if reached(cfg, c / k)), k + 1)
         self.head = _take(self.starts, slice(0, self.first))  # the first stage's starts
         self.tail = _take(self.starts, slice(self.first, k))  # the rest (none unstaged)
-        self.engine = native_rollout.NativeRollout(world, cfg, self.n, self.first)
+        self.engine = native_rollout.make(world, cfg, self.n, self.first)
         self.rest_engines: dict[int, Any] = {}  # native, m x the other starts, built by m
         self.confirm_engine = None  # native, 1 x ga.confirm_starts, built on first use
         self.analyser = None  # MJX, built when a candidate first passes natively
@@ -114,7 +117,7 @@ class SuccessCheck:
             if m not in self.rest_engines:
                 from quadstep.core import native_rollout
 
-                self.rest_engines[m] = native_rollout.NativeRollout(self.world, self.cfg, m, k - first)
+                self.rest_engines[m] = native_rollout.make(self.world, self.cfg, m, k - first)
             rest = self.rest_engines[m].run(batch[alive], self.tail)
             rates[alive] = (wins[alive] + success.episode_success(rest).sum(axis=1)) / k
         return rates
@@ -144,9 +147,7 @@ class SuccessCheck:
         from quadstep.core import native_rollout
 
         if self.confirm_engine is None:
-            self.confirm_engine = native_rollout.NativeRollout(
-                self.world, self.cfg, 1, self.cfg.ga.confirm_starts
-            )
+            self.confirm_engine = native_rollout.make(self.world, self.cfg, 1, self.cfg.ga.confirm_starts)
         return float(success.episode_success(self.confirm_engine.run(genome[None], self.confirmation)).mean())
 
 

@@ -51,6 +51,11 @@ P128 = {"ga.population": 128}
 """The population of every arm measured before the default became 64 genomes (18 December
 2026): pinned, so that each arm stays the setting its records ran (``<arm>/config.json``)."""
 
+NUMPY_CONTROLLER = {"rollout.native_controller": "numpy"}
+"""The native engine's controller of every arm measured before it moved into MuJoCo's threads
+(18 December 2026): each arm but ``default`` keeps it (``arm_config``), so that re-running an
+arm reproduces its records, and population_64 is today's default with the NumPy controller."""
+
 OUTCOME = "outcome.json"
 
 
@@ -209,13 +214,15 @@ def arm(name: str) -> Arm:
 
 def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDGET) -> Config:
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
-    generations as ``budget`` env-steps buy at its population x starts x steps."""
+    generations as ``budget`` env-steps buy at its population x starts x steps; every arm
+    but the default with the NumPy controller it was measured with (``NUMPY_CONTROLLER``)."""
     from quadstep.core import config as config_mod
     from quadstep.core import rollout
 
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
-    cfg = cfg.replace({**a.updates, **(setting or {}), "ga.until_success": True})
+    pinned = {} if a.name == "default" else NUMPY_CONTROLLER
+    cfg = cfg.replace({**pinned, **a.updates, **(setting or {}), "ga.until_success": True})
     cfg = cfg.replace(**{"ga.generations": max(1, budget // rollout.env_steps_per_generation(cfg))})
     config_mod.validate(cfg)
     return cfg
@@ -229,7 +236,7 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
     cfg_file = run_dir.parent / "config.json"
     # before a finished run is kept: an arm whose setting changed (the default of 18
     # December) must not count the old setting's runs as its own
-    if cfg_file.is_file() and config_mod.to_dict(config_mod.load(cfg_file)) != config_mod.to_dict(cfg):
+    if cfg_file.is_file() and config_mod.to_dict(config_mod.load_saved(cfg_file)) != config_mod.to_dict(cfg):
         raise RunError(
             f"{cfg_file} holds another config than arm {run_dir.parent.name}'s today; "
             f"move {run_dir.parent} away (or name another --out)"
