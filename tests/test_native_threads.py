@@ -139,3 +139,28 @@ def test_drawn_terrains_are_the_numpy_engines_and_the_world_comes_back(tiny_worl
     )
     for f in rollout.Summary._fields:
         np.testing.assert_array_equal(getattr(again, f), getattr(fresh, f), err_msg=f)
+
+
+def test_an_arrival_earns_the_cap_to_the_end_as_in_the_numpy_engine():
+    """Walkers near the prior on a near goal over a low step: some arrive (at the same
+    steps in both engines) and, with at_goal="end", earn the cap for every step left."""
+    from quadstep.core import world as world_mod
+
+    near = {"world.step_x": 0.31, "world.goal_x": 0.6, "world.step_height_ratio": 0.05}
+    cfg = config.replace(
+        config.default_config(), {**near, "rollout.episode_seconds": 3.0, "rollout.n_starts": 2}
+    )
+    w = world_mod.load(cfg.world)
+    rng = np.random.default_rng(0)
+    mean = np.asarray(ann.prior_mean(cfg.ann), np.float32)
+    genomes = np.stack(
+        [mean + s * rng.standard_normal(mean.shape).astype(np.float32) for s in (0, 0.1, 0.1, 0.3)]
+    )
+    starts = jax.tree.map(lambda a: np.asarray(a)[:2], evolve.run_starts(w, cfg, 0, "training", 0))
+    a = native_rollout.NativeRollout(w, cfg, 4, 2).run(genomes, starts)
+    b = native_threads.ThreadedRollout(w, cfg, 4, 2).run(genomes, starts)
+    assert a.reached.any() and not a.reached.all()
+    _same_outcomes(b, a)
+    np.testing.assert_allclose(b.fitness, a.fitness, rtol=1e-4)
+    steps, cap = rollout.n_steps(cfg), cfg.fitness.cap
+    assert (b.fitness[b.reached] > cap * (steps - b.steps_to_goal[b.reached]) - 1e-3).all()

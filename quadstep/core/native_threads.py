@@ -190,6 +190,7 @@ class ThreadedRollout:
         finally:
             mujoco.set_mjcb_control(previous)
         self._last_step()
+        self._cap_after_arrival()
         # the controller runs inside the physics' calls: "physics" is both
         self.timing = {"controller": 0.0, "physics": t_step, "host": time.perf_counter() - t_run - t_step}
         return self.rules.summary(self._episode())
@@ -219,6 +220,16 @@ class ThreadedRollout:
             running & (ud[:, STEP] >= self.steps) & (reset | ~rollout.sane(self._qpos, self._qvel, xp=np))
         )
         ud[blew_up, UNSTABLE] = 1.0
+
+    def _cap_after_arrival(self) -> None:
+        """With at_goal="end" every step after the arrival earns the cap (``EpisodeRules.update``
+        scores an arrived episode on, frozen; the callback leaves it alone from the step
+        after its arrival, ``STEP``, so those steps are added here)."""
+        if not self.rules.end_at_goal:
+            return
+        ud = self._ud
+        arrived = (ud[:, REACHED] != 0) & (ud[:, ALIVE] != 0)
+        ud[arrived, FIT] += self.cfg.fitness.cap * (self.steps - ud[arrived, STEP])
 
     def _episode(self) -> rollout.Episode:
         """The bookkeeping as ``rollout.Episode`` (P, K), in the NumPy engine's dtypes."""
