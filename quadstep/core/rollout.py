@@ -48,7 +48,7 @@ class RolloutConfig:
       champion then succeeded from 23 of 32 held-out starts, with "min" 32 of 32).
     engine: what runs a generation's episodes (``ENGINES``): "mjx" (the compiled
       MJX scan, the engine on accelerators), "native" (``mujoco.batch`` with the
-      controller in NumPy, ``quadstep.core.native_rollout``: the faster one on CPU)
+      controller where ``native_controller`` puts it: the faster one on CPU)
       or "auto" (native on a CPU, mjx on a GPU or TPU).
     native_controller: where the native engine runs the controller and the episode rules
       (``NATIVE_CONTROLLERS``): "threads" (compiled into MuJoCo's control callback, in
