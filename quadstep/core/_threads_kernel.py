@@ -38,26 +38,23 @@ from quadstep.core.native_threads import (  # userdata's slots
 )
 
 
-@intrinsic
-def _f64(typingctx: Any, addr: Any) -> Any:
-    """The address (int64) as a float64 pointer."""
-    sig = types.CPointer(types.float64)(types.int64)
+def _pointer_to(dtype: Any) -> Any:
+    """An intrinsic that casts an address (int64) to a pointer to ``dtype``."""
 
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+    @intrinsic
+    def cast(typingctx: Any, addr: Any) -> Any:
+        sig = types.CPointer(dtype)(types.int64)
 
-    return sig, codegen
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            return builder.inttoptr(args[0], context.get_value_type(types.CPointer(dtype)))
+
+        return sig, codegen
+
+    return cast
 
 
-@intrinsic
-def _i64(typingctx: Any, addr: Any) -> Any:
-    """The address (int64) as an int64 pointer."""
-    sig = types.CPointer(types.int64)(types.int64)
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.int64)))
-
-    return sig, codegen
+_f64 = _pointer_to(types.float64)
+_i64 = _pointer_to(types.int64)
 
 
 @njit(cache=True)
