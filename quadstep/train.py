@@ -78,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--engine",
         choices=["auto", "mjx", "native"],
         default=None,
-        help="rollout.engine: what runs the episodes; native (mujoco.batch, NumPy controller) or "
+        help="rollout.engine: what runs the episodes; native (mujoco.batch, its controller in "
+        "MuJoCo's threads: rollout.native_controller) or "
         f"mjx (the compiled MJX scan); auto: native on CPU, mjx on GPU (default {d.rollout.engine})",
     )
     p.add_argument(

@@ -57,6 +57,7 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     assert (mj["engine"], nt["engine"], npy["engine"], jx["engine"]) == (
         "mjx", "native", "native, NumPy controller", "native, JAX controller per step"
     )  # fmt: skip
+    assert (nt["controller"], npy["controller"]) == ("threads", "numpy")
     assert nt["controller_s"] == 0 and _positive(nt["physics_s"]) and _positive(res["native_over_numpy"])
     for key in ("env_steps_per_s", "s_per_generation", "compile_s", "peak_bytes", "temp_bytes"):
         assert _positive(mj[key]), key

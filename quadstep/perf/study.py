@@ -151,7 +151,7 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
         r = by[engine]
         label = f"MJX, {r['devices']} device(s)" if engine == "mjx" else f"native, {r['threads']} threads"
         log(report.row_line(label, r))
-        if engine == "native" and r["controller_s"] == 0:  # the controller inside the physics' calls
+        if engine == "native" and r["controller"] == "threads":  # inside the physics' calls
             log(
                 f"  native split: physics with the controller in its threads {r['physics_s']:.2f} s, the rest {r['host_s']:.2f} s"
             )

@@ -178,7 +178,8 @@ def measure(items: list[Timed], repeats: int) -> list[dict[str, Any]]:
 def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine: str = "mjx") -> Timed:
     """The training step of an engine (one generation per call: ask, the episodes, tell),
     compiled; info has its devices, trace and compile s and memory bytes.  The native
-    engine's calls also report their split, s: controller_s (NumPy), physics_s, host_s."""
+    engine's calls also report their split, s: controller_s (NumPy's; 0 in MuJoCo's threads),
+    physics_s, host_s; its info names the controller ("threads" or "numpy")."""
     from quadstep.core import rollout
 
     gen = Generation(world, cfg, n_devices, engine)
@@ -192,7 +193,10 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
 
     info = {"devices": gen.n_devices, "trace_s": gen.trace_s, "compile_s": gen.compile_s, **gen.memory}
     if native:
+        from quadstep.core import native_threads
+
         info["threads"] = native.batch.nthread
+        info["controller"] = "threads" if native_threads.chosen(cfg) else "numpy"
     peak = _device_peak()
     if peak and engine == "mjx":
         info["device_peak_bytes"] = peak

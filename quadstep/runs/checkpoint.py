@@ -44,7 +44,7 @@ CKPT_DIR = "checkpoints"
 KEEP = 3
 """Checkpoints kept (the newest ones); older ones are removed after a new one is durable."""
 _NAME = re.compile(r"^ckpt-(\d{6,})\.npz$")
-VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax")
+VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax", "numba")
 """Package versions that must match for a resumed run to continue bit for bit (those the
 checkpoint recorded: one written before a key was recorded is not checked on it)."""
 

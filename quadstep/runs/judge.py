@@ -162,8 +162,7 @@ def final_evaluation(
             "fitness": re_fit,
             "gap": re_fit - best.fitness,
             "engine": engine,
-            "note": "the best genome re-run alone from its generation's starts by the engine that "
-            "trained it; a gap is float32 batch-layout noise amplified by the gait's sensitivity",
+            "note": reevaluation_note(cfg, engine),
         },
         "heldout": heldout_figures(held, cfg.success.rate),
     }
@@ -173,6 +172,21 @@ def final_evaluation(
     if video:
         summary["video"] = best_video(an, held, pick, out / rundir.VIDEO)
     return summary
+
+
+def reevaluation_note(cfg: Config, engine: str) -> str:
+    """What summary.json's re-run gap means for a run of ``cfg`` trained by ``engine``."""
+    what = "the best genome re-run alone from its generation's starts by the engine that trained it"
+    if cfg.ga.strategy == "averaging_ga":
+        why = (
+            "its training fitness is the mean of its scores over every generation that scored it, "
+            "each from that generation's starts, so the gap is this one score's distance from that mean"
+        )
+    elif engine == "native":
+        why = "a native episode does not depend on its batch, so the gap is 0"
+    else:
+        why = "a gap is float32 batch-layout noise amplified by the gait's sensitivity"
+    return f"{what}; {why}"
 
 
 def heldout_figures(held: Evaluation, rate: float) -> dict[str, Any]:

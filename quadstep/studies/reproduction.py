@@ -336,13 +336,13 @@ def first_success_generation(run: Run, an: Analyser, starts: Start) -> int | Non
 
 
 def fmt(v: Any) -> str:
-    """A table cell: – for None, yes/no, 2 decimals (or none past 100)."""
+    """A table cell: – for None, yes/no, 3 significant figures (all the integer digits past 100)."""
     if v is None:
         return "–"
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
-        return f"{v:.2f}" if abs(v) < 100 else f"{v:.0f}"
+        return f"{v:.2f}" if abs(v) < 10 else f"{v:.1f}" if abs(v) < 100 else f"{v:.0f}"
     return str(v)
 
 
