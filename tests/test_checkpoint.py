@@ -146,7 +146,7 @@ def test_a_checkpoint_of_another_config_says_what_differs(tmp_path, blocks, ctx)
     assert 'rollout.aggregate: "q25" != "min"' in str(e.value)
 
 
-@pytest.mark.parametrize("package", ["quadstep", "jax", "evosax", "mujoco-core", "mujoco-mjx"])
+@pytest.mark.parametrize("package", ["quadstep", "jax", "evosax", "mujoco-core", "mujoco-mjx", "numba"])
 def test_a_checkpoint_of_other_package_versions_is_refused(tmp_path, blocks, ctx, package):
     s1, rows1, _, _ = blocks
     template, cfg_dict, seed, vers = ctx
