@@ -30,11 +30,14 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
     assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"
     # the arms measured before the default's 64 genomes keep the 128 they ran with
     assert st.arm_config(st.arm("default")).ga.population == 64
-    # population_64 is the default with the NumPy controller every arm before it ran with
-    numpy_default = st.arm_config(st.arm("default")).replace({"rollout.native_controller": "numpy"})
-    assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(numpy_default)
-    assert st.arm_config(st.arm("default")).rollout.native_controller == "auto"
+    # population_64 is the default with the NumPy controller and unstaged check every arm before it ran with
+    before = st.arm_config(st.arm("default")).replace(st.MEASURED_BEFORE)
+    assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(before)
+    default = st.arm_config(st.arm("default"))
+    assert (default.rollout.native_controller, default.ga.check_first_starts) == ("auto", 8)
     assert all(st.arm_config(a).rollout.native_controller == "numpy" for a in st.ARMS if a.name != "default")
+    staged = {a.name for a in st.ARMS if st.arm_config(a).ga.check_first_starts}
+    assert staged == {"default", "check_first_8"}
     small = st.arm_config(st.arm("population_32"))
     assert (small.ga.population, small.ga.generations, small.ga.generations_per_call) == (32, 360, 10)
     old = st.arm_config(st.arm("population_128"))

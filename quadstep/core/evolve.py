@@ -81,10 +81,12 @@ class GAConfig:
       confirmation).
     check_first_starts: the check runs the candidates natively from this many of the
       validation starts first, and from the rest only those that can still reach
-      ``stop_rate`` (0, or >= ``champion_starts``: every start at once, the default).
-      Cheaper where most candidates fail the first starts (a check of 9 candidates on the
-      AMD EPYC: 1.3-1.4 s where none survives them, against 3.4-3.5 s at once); not the default
-      yet: measured on two seeds only (``docs/strategies.md``).
+      ``stop_rate`` (0, or >= ``champion_starts``: every start at once).  With the
+      controller in MuJoCo's threads a run's training, stop and champion are those of every
+      start at once, bit for bit (each episode's arithmetic is its own), and the check is
+      cheaper where most candidates fail the first starts: seed 112 of the unseen seeds
+      re-run with it checked in 32 s against 76 s, the same 135 generations
+      (``docs/strategies.md``).
     """
 
     strategy: str = "averaging_ga"
@@ -104,7 +106,7 @@ class GAConfig:
     until_success: bool = True
     stop_rate: float = 0.875
     confirm_starts: int = 32
-    check_first_starts: int = 0
+    check_first_starts: int = 8
 
 
 @struct.dataclass

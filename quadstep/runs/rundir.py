@@ -103,7 +103,9 @@ METRIC_FIELDS = (
 """metrics.csv's columns: ``evolve.GenMetrics`` (fitness E of the population, aggregated
 over starts as ``rollout.aggregate`` says); validation_success, on a block's last row when
 ``ga.until_success`` is on (NaN otherwise), the highest success rate of the champion
-candidates from the validation starts (``quadstep.runs.until_success``); the block's wall
+candidates from the validation starts (``quadstep.runs.until_success``; with
+``ga.check_first_starts``, a candidate that could no longer pass is rated on the first
+starts alone); the block's wall
 seconds per generation and env-steps/s; elapsed_s, the wall seconds from the command's
 start (compile included, every resumed part added) to the end of that generation.  The
 run's time to success is the elapsed_s of the row whose validation_success reached

@@ -23,7 +23,7 @@ Why each stage:
   of 32 starts about half the time, and at 26 / 26 two of the study's ten seeds stopped
   with such a gait (``docs/strategies.md``, with the replay of other rules on traced runs).
 
-- The first validation starts (``ga.check_first_starts``, off by default): a candidate
+- The first validation starts (``ga.check_first_starts``, 8 by default): a candidate
   that has failed more of them than ``ga.stop_rate`` allows of all the validation starts
   cannot pass, and is not run from the rest.  The starts and the bar are those of all
   starts at once, and so are the rates, bit for bit, with the controller in MuJoCo's

@@ -51,10 +51,12 @@ P128 = {"ga.population": 128}
 """The population of every arm measured before the default became 64 genomes (18 December
 2026): pinned, so that each arm stays the setting its records ran (``<arm>/config.json``)."""
 
-NUMPY_CONTROLLER = {"rollout.native_controller": "numpy"}
-"""The native engine's controller of every arm measured before it moved into MuJoCo's threads
-(18 December 2026): each arm but ``default`` keeps it (``arm_config``), so that re-running an
-arm reproduces its records, and population_64 is today's default with the NumPy controller."""
+MEASURED_BEFORE = {"rollout.native_controller": "numpy", "ga.check_first_starts": 0}
+"""What every arm but ``default`` was measured with before the native engine's controller
+moved into MuJoCo's threads and the check became staged (18 December 2026): the NumPy
+controller and every validation start at once.  Each arm but ``default`` keeps them
+(``arm_config``; an arm's own updates come after, as check_first_8's), so that re-running
+an arm reproduces its records, and population_64 is today's default as it was measured."""
 
 OUTCOME = "outcome.json"
 
@@ -126,8 +128,9 @@ ARMS = (
     ),
     Arm(
         "check_first_8",
-        "the default, its check running the candidates from the first 8 validation starts "
-        "and from the other 24 only those that can still pass (ga.check_first_starts=8)",
+        "population_64, its check running the candidates from the first 8 validation starts "
+        "and from the other 24 only those that can still pass (ga.check_first_starts=8, "
+        "today's default)",
         {"ga.population": 64, "ga.check_first_starts": 8},
     ),
     Arm(
@@ -215,13 +218,13 @@ def arm(name: str) -> Arm:
 def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDGET) -> Config:
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
     generations as ``budget`` env-steps buy at its population x starts x steps; every arm
-    but the default with the NumPy controller it was measured with (``NUMPY_CONTROLLER``)."""
+    but the default with the engine settings it was measured with (``MEASURED_BEFORE``)."""
     from quadstep.core import config as config_mod
     from quadstep.core import rollout
 
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
-    pinned = {} if a.name == "default" else NUMPY_CONTROLLER
+    pinned = {} if a.name == "default" else MEASURED_BEFORE
     cfg = cfg.replace({**pinned, **a.updates, **(setting or {}), "ga.until_success": True})
     cfg = cfg.replace(**{"ga.generations": max(1, budget // rollout.env_steps_per_generation(cfg))})
     config_mod.validate(cfg)
