@@ -196,7 +196,7 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
         from quadstep.core import native_threads
 
         info["threads"] = native.batch.nthread
-        info["controller"] = "threads" if native_threads.chosen(cfg) else "numpy"
+        info["controller"] = "threads" if isinstance(native, native_threads.ThreadedRollout) else "numpy"
     peak = _device_peak()
     if peak and engine == "mjx":
         info["device_peak_bytes"] = peak
