@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout too
 
-from quadstep import _cli  # noqa: E402
+from quadstep.cli import common as _cli  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
 
@@ -39,8 +39,9 @@ def candidates(run) -> list[tuple[str, list]]:
     import jax
     import numpy as np
 
-    from quadstep.core import config, evolve
+    from quadstep import config
     from quadstep.errors import RunError
+    from quadstep.evolve import generation as evolve
     from quadstep.runs import checkpoint, rundir
 
     ev = evolve.Evolver(run.world, run.cfg, seed=run.seed, engine="native")

@@ -1,5 +1,5 @@
 """Side by side: a native training generation stepping every episode to the end, and one
-stepping only the episodes still running (``NativeRollout(freeze=True)``, the default).
+stepping only the episodes still running (``NativeEngine(freeze=True)``, the default).
 
 For each run directory: its newest checkpoint's population from its last generation's
 training starts (a late population), and its seed's generation-0 population (random
@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout too
 
-from quadstep import _cli  # noqa: E402
+from quadstep.cli import common as _cli  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
 
@@ -36,7 +36,7 @@ def populations(run_dir: Path):
     import jax
     import numpy as np
 
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
     from quadstep.runs import checkpoint
     from quadstep.runs.run import load
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import numpy as np
 
-    from quadstep.core import native_rollout
+    from quadstep.engines import native
 
     try:
         for run_dir in args.runs:
@@ -66,14 +66,12 @@ def main(argv: list[str] | None = None) -> int:
             for label, genomes, starts in pops:
                 starts = jax.tree.map(np.asarray, starts)
                 p, k = genomes.shape[0], int(starts.qpos.shape[0])
-                engines = {
-                    f: native_rollout.NativeRollout(run.world, run.cfg, p, k, freeze=f) for f in (False, True)
-                }
+                engines = {f: native.NativeEngine(run.world, run.cfg, p, k, freeze=f) for f in (False, True)}
                 secs, out, stepped = {False: [], True: []}, {}, {}
                 for _ in range(max(1, args.repeats)):
                     for f, eng in engines.items():
                         t = time.perf_counter()
-                        out[f] = eng.run(genomes, starts)
+                        out[f] = eng.run(genomes, starts).summary
                         secs[f].append(time.perf_counter() - t)
                         stepped[f] = eng.stepped
                 same = all(np.array_equal(a, b) for a, b in zip(out[False], out[True], strict=True))

@@ -9,8 +9,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from quadstep import _cli  # noqa: E402
-from quadstep.reproduce import main  # noqa: E402
+from quadstep.cli import common as _cli  # noqa: E402
+from quadstep.cli.reproduce import main  # noqa: E402
 
 if __name__ == "__main__":
     _cli.exit_process(main())

@@ -10,7 +10,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout too
 
-from quadstep import _cli  # noqa: E402
+from quadstep.cli import common as _cli  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
 
@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _cli.parser(
         "python experiments/sensitivity.py",
         "For each run directory, run its champion from one of its start sets in both native code "
-        "paths (the controller in NumPy and in JAX) and as R replicates with every weight moved by "
+        "engines (native, and MJX with --mjx) and as R replicates with every weight moved by "
         "ULPS float32 units in the last place; print how many starts succeed in each and how many "
         "change outcome.",
     )

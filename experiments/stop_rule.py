@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from quadstep import _cli
+from quadstep.cli import common as _cli
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
         "--report-only", action="store_true", help="only write stop_rule.md from the traces in OUT"
     )
     a = p.parse_args(argv)
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.studies import reproduction, stop_rule
 
     out = Path(a.out)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from quadstep import _cli  # noqa: E402
+from quadstep.cli import common as _cli  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
 

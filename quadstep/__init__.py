@@ -27,11 +27,14 @@ is a value MuJoCo refuses (``MUJOCO_GL=nosuch``: ``import mujoco`` would raise, 
 no training could start): then it is taken out of the environment (only rendering
 needs it) and a video says what to set instead.
 
-Layers: ``quadstep.core`` (world, CPG, ANN, controller, fitness, episodes,
-evolution, config, engines), ``quadstep.runs`` (the run directory, training,
-checkpoints, the final judgement, episodes, progress), ``quadstep.viz`` (plots,
-video), ``quadstep.studies`` (many runs) and ``quadstep.perf`` (benchmarks); the
-command lines are ``python -m quadstep.train | evaluate | bench | reproduce``.
+Layers, each importing only those before it: ``quadstep.model`` (the world, the CPGs,
+the ANN, the controller, eq 9 and the episode rules: pure JAX functions of one episode),
+``quadstep.viz`` (plots, video), ``quadstep.config``, ``quadstep.engines`` (MJX, and
+native MuJoCo running the model's step compiled into its threads), ``quadstep.evolve``
+(the GA and the compiled generation), ``quadstep.runs`` (the run directory, training,
+sweeps, checkpoints, the judgement, episodes, progress), ``quadstep.studies`` (many
+runs), ``quadstep.perf`` (benchmarks) and ``quadstep.cli`` (the command lines:
+``python -m quadstep.train | evaluate | bench | reproduce | sweep``).
 """
 
 import importlib as _importlib
@@ -75,13 +78,14 @@ from quadstep.devices import configure_host_devices as configure_devices  # noqa
 from quadstep.devices import enable_compilation_cache  # noqa: E402
 from quadstep.errors import QuadstepError  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _LAZY = {
-    "Config": ("quadstep.core.config", "Config"),
-    "default_config": ("quadstep.core.config", "default_config"),
-    "config": ("quadstep.core.config", None),
+    "Config": ("quadstep.config", "Config"),
+    "default_config": ("quadstep.config", "default_config"),
+    "config": ("quadstep.config", None),
     "train": ("quadstep.runs.training", "train"),
+    "sweep": ("quadstep.runs.sweeping", "sweep"),
     "load": ("quadstep.runs.run", "load"),
     "Run": ("quadstep.runs.run", "Run"),
     "Episode": ("quadstep.runs.episode", "Episode"),
@@ -102,8 +106,7 @@ def __getattr__(name: str):
     module, attr = _LAZY[name]
     value = _importlib.import_module(module)
     value = value if attr is None else getattr(value, attr)
-    if name != "train":  # quadstep.train is also a submodule (the command line); see train.py
-        globals()[name] = value
+    globals()[name] = value
     return value
 
 

@@ -111,7 +111,7 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
         # a multi-process run compiles afresh: with executables loaded from the cache (even
         # each process's own) the first collective hung (jax 0.12, gloo, native engine)
         return
-    from quadstep.runs import atomic
+    from quadstep import atomic
 
     try:
         Path(path).mkdir(parents=True, exist_ok=True)

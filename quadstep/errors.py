@@ -23,11 +23,11 @@ class QuadstepError(Exception):
 
 
 class ConfigError(QuadstepError, ValueError):
-    """A config key or value is wrong (``quadstep.core.config``)."""
+    """A config key or value is wrong (``quadstep.config``)."""
 
 
 class WorldError(QuadstepError, ValueError):
-    """The MJCF world cannot be built from the config (``quadstep.core.world``)."""
+    """The MJCF world cannot be built from the config (``quadstep.model.world``)."""
 
 
 class CheckpointError(QuadstepError, ValueError):

@@ -35,6 +35,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from quadstep import versions as versions_mod
+
 SUBDIR = "traced"
 """The entries' directory, inside the compilation cache's."""
 
@@ -84,17 +86,16 @@ def model_digest(model: Any) -> str:
 
 
 @functools.cache
-def _environment() -> str:
-    """The digest of quadstep's source and of the versions and settings a trace depends on."""
+def environment() -> str:
+    """The digest of quadstep's source and of the versions and settings a trace (or a
+    generated kernel) depends on."""
     import jax
-
-    from quadstep.runs import rundir
 
     h = hashlib.sha256()
     package = Path(__file__).resolve().parent
     for f in sorted(package.rglob("*.py")):
         h.update(str(f.relative_to(package)).encode() + b"\0" + f.read_bytes() + b"\0")
-    versions = json.dumps(rundir.versions(), sort_keys=True)  # the versions a run records
+    versions = json.dumps(versions_mod.versions(), sort_keys=True)  # the versions a run records
     h.update(f"{versions};{jax.default_backend()};{jax.config.values['jax_enable_x64']}".encode())
     return h.hexdigest()
 
@@ -103,7 +104,7 @@ def _digest(name: str, key: Any, in_tree: Any, avals: tuple) -> str:
     # a structure's static data prints as "<... object at 0x...>" (MJX keeps the model's
     # static arrays so): the address differs every process, and the content is the key's
     structure = re.sub(r" at 0x[0-9a-fA-F]+", "", str(in_tree))
-    text = json.dumps([name, key, structure, avals, _environment()], sort_keys=True, default=str)
+    text = json.dumps([name, key, structure, avals, environment()], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -178,7 +179,7 @@ def _jit_unexported(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> 
 def _save(path: Path, exported: Any, out_tree: Any) -> None:
     """Best effort: a cache that cannot be written (or an entry that cannot be serialised)
     only costs the next process the trace."""
-    from quadstep.runs import atomic
+    from quadstep import atomic
 
     try:
         data = pickle.dumps((bytes(exported.serialize()), out_tree))

@@ -53,7 +53,8 @@ def cache_dir(tmp_path_factory):
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache(cache_dir):
     """The tests' own compiles use the session's cache too: each pytest-xdist worker compiles
-    the shared fixtures (tiny_evolver, tiny_analyser, ...), and the second loads the first's."""
+    the shared fixtures (tiny_evolver, tiny_mjx, ...), and the second loads the first's;
+    the native engine's generated kernels are kept beside it (``numba/``)."""
     from quadstep import devices
 
     devices.enable_compilation_cache(cache_dir)
@@ -61,14 +62,14 @@ def _compilation_cache(cache_dir):
 
 @pytest.fixture(scope="session")
 def tiny_cfg():
-    from quadstep.core import config
+    from quadstep import config
 
     return config.replace(config.default_config(), {"ga.population": 8, "ga.generations": 4, **TINY})
 
 
 @pytest.fixture(scope="session")
 def tiny_world(tiny_cfg):
-    from quadstep.core import world
+    from quadstep.model import world
 
     return world.load(tiny_cfg.world)
 
@@ -86,7 +87,7 @@ def tiny_evolver(tiny_world, tiny_cfg, shardings):
     import jax
 
     from quadstep._mjx import mjx
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     batch, rep = shardings
     ev = evolve.Evolver(tiny_world, tiny_cfg, seed=0, sharding=batch, replicated=rep)
@@ -95,11 +96,11 @@ def tiny_evolver(tiny_world, tiny_cfg, shardings):
 
 
 @pytest.fixture(scope="session")
-def tiny_analyser(tiny_world, tiny_cfg):
-    """The MJX analysis path (record=True) for tiny_cfg, 4 starts, compiled once."""
-    from quadstep.core import analysis
+def tiny_mjx(tiny_world, tiny_cfg):
+    """The MJX engine recording one genome of tiny_cfg from up to 4 starts, compiled once."""
+    from quadstep import engines
 
-    return analysis.Analyser(tiny_world, tiny_cfg, n=4)
+    return engines.make(tiny_world, tiny_cfg, 1, 4, name="mjx", record=True)
 
 
 TINY_TRAIN = ["--population", "8", "--generations", "3", *TINY_SETS, "--seed", "3"]

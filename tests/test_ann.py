@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import ann
+from quadstep.model import ann
 
 CFG = ann.ANNConfig()
 

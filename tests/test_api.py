@@ -57,14 +57,20 @@ def test_config_replace_takes_dotted_keys_and_errors_are_quadstep_errors():
         qs.load(ROOT / "no-such-run")
 
 
-def test_train_is_the_function_even_after_the_command_line_is_imported(monkeypatch):
-    """``quadstep.train`` is also the command line's module; importing that keeps qs.train callable."""
-    import quadstep.train as cli
-    from quadstep.runs import training
+def test_train_and_sweep_are_plain_functions_and_their_command_lines_are_apart():
+    """``qs.train`` and ``qs.sweep`` are the functions; ``python -m quadstep.train`` (and
+    sweep) run the command lines in ``quadstep.cli``, and importing those entry points is
+    refused with what to import instead (it would put a module where the function is)."""
+    import types
 
-    seen = []
-    monkeypatch.setattr(training, "train", lambda *a, **k: seen.append((a, k)) or "run")
-    assert qs.train is cli and qs.train("cfg", seed=1) == "run" and seen == [(("cfg",), {"seed": 1})]
+    from quadstep.runs import sweeping, training
+
+    assert qs.train is training.train and isinstance(qs.train, types.FunctionType)
+    assert qs.sweep is sweeping.sweep and isinstance(qs.sweep, types.FunctionType)
+    for name in ("train", "sweep", "evaluate", "bench", "reproduce"):
+        with pytest.raises(ImportError, match=f"python -m quadstep.{name}"):
+            __import__(f"quadstep.{name}")
+    assert qs.train is training.train  # still the function
 
 
 def test_train_returns_the_run_it_wrote(tiny_run):

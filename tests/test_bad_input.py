@@ -22,8 +22,9 @@ import jax.numpy as jnp
 import pytest
 from conftest import TINY_SETS, TINY_TRAIN
 
-import quadstep.train as train  # the command line under test
-from quadstep.core import config, world
+from quadstep import config
+from quadstep.cli import train  # the command line under test
+from quadstep.model import world
 from quadstep.runs import checkpoint, rundir
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -256,7 +257,7 @@ def test_an_unreadable_config_file_is_refused(tmp_path, capsys):
 
 _RENDER = """
 import os, quadstep, mujoco
-from quadstep.core import world
+from quadstep.model import world
 from quadstep.viz import video
 w = world.load()
 print("MUJOCO_GL left:", os.environ.get("MUJOCO_GL"))

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-import quadstep.bench as bench  # the command line under test
+from quadstep.cli import bench  # the command line under test
 
 TINY = ["--population", "4", "--starts", "2", "--seconds", "0.05", "--repeats", "1", "--nthread", "2"]
 
@@ -42,31 +42,18 @@ def test_bench_prints_mjx_native_ratio_and_compile_times(tmp_path):
     for text in (
         "MJX, 2 device(s)",
         "native, 2 threads",
-        "NumPy controller and rules",
         "physics with the controller in its threads",
-        "native, NumPy controller",
-        "native / its NumPy-controller peer",
-        "native, JAX controller per step",
         "MJX / native throughput",
         "warm, in a fresh",
         "training (default engine: native)",
     ):
         assert text in r.stdout, r.stdout
     res = json.loads(out.read_text())
-    mj, nt, npy, jx = res["main"][:4]
-    assert (mj["engine"], nt["engine"], npy["engine"], jx["engine"]) == (
-        "mjx", "native", "native, NumPy controller", "native, JAX controller per step"
-    )  # fmt: skip
-    assert (nt["controller"], npy["controller"]) == ("threads", "numpy")
-    assert nt["controller_s"] == 0 and _positive(nt["physics_s"]) and _positive(res["native_over_numpy"])
+    mj, nt = res["main"][:2]
+    assert (mj["engine"], nt["engine"]) == ("mjx", "native")
+    assert _positive(nt["physics_s"]) and nt["host_s"] >= 0 and _positive(nt["env_steps_per_s"])
     for key in ("env_steps_per_s", "s_per_generation", "compile_s", "peak_bytes", "temp_bytes"):
         assert _positive(mj[key]), key
-    for row in (npy, jx):
-        assert (
-            _positive(row["env_steps_per_s"])
-            and _positive(row["physics_s"])
-            and _positive(row["controller_s"])
-        )
     assert _positive(res["mjx_over_native"]) and res["default_engine"] == "native"
     for row in (mj, nt):  # each training engine's warm start, from a fresh process
         assert _positive(row["warm_start"]["compile_s"]) and _positive(row["warm_start"]["total_s"]), row

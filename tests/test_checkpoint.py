@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import config
-from quadstep.runs import atomic, checkpoint, rundir
+from quadstep import atomic, config
+from quadstep.runs import checkpoint, rundir
 from quadstep.runs.checkpoint import CheckpointError
 
 

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from quadstep.core import config, world
-from quadstep.core.ann import ANNConfig
-from quadstep.core.cpg import CPGConfig
-from quadstep.core.fitness import FitnessConfig
-from quadstep.core.rollout import RolloutConfig
+from quadstep import config
 from quadstep.errors import ConfigError, QuadstepError, WorldError
+from quadstep.model import world
+from quadstep.model.ann import ANNConfig
+from quadstep.model.cpg import CPGConfig
+from quadstep.model.fitness import FitnessConfig
+from quadstep.model.rollout import RolloutConfig
 from quadstep.viz.video import VideoConfig
 
 DEFAULT = config.default_config()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from quadstep import constants as C
-from quadstep.core import cpg
+from quadstep.model import cpg
 
 DT = 0.01
 CFG = cpg.CPGConfig()

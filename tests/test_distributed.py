@@ -154,7 +154,7 @@ def test_a_launcher_layout_is_detected_and_one_process_can_opt_out(monkeypatch):
     assert distributed.Cluster.detect() is None, "an sbatch script itself is no task of srun"
     monkeypatch.setenv("SLURM_STEP_ID", "0")
     assert distributed.Cluster.detect(30.0) == distributed.Cluster(4, 2, timeout_s=30.0)
-    import quadstep.train as train_cli  # the command line (quadstep.train is also the function)
+    from quadstep.cli import train as train_cli
 
     args = train_cli.build_parser().parse_args(["--num-processes", "1"])
     assert train_cli._cluster(args) == distributed.Cluster(num_processes=1)  # one process, not 4

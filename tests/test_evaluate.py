@@ -7,8 +7,8 @@ import pytest
 from conftest import run_cli
 
 import quadstep as qs
-import quadstep.evaluate as evaluate  # the command line under test
-from quadstep.core import rollout
+from quadstep.cli import evaluate  # the command line under test
+from quadstep.model import rollout
 from quadstep.runs.episode import run_episode
 from quadstep.viz import video
 
@@ -48,11 +48,13 @@ def test_cli_writes_figures_plots_and_videos(evaluated):
     assert str(out) in p.stdout  # the summary names where everything went
 
 
-def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
+def test_cli_episode_is_the_api_episode(evaluated, tiny_mjx):
     """The command and ``Run.episode`` (as a notebook calls it) run the same episode."""
     run_dir, out, _ = evaluated
     fig = json.loads((out / "episode.json").read_text())
-    ep = run_episode(qs.load(run_dir), 0, analyser=tiny_analyser)  # Run.episode, with a compiled rollout
+    run = qs.load(run_dir)
+    run._engines["mjx"] = tiny_mjx  # the session's compiled rollout (the same episodes)
+    ep = run_episode(run, 0)  # Run.episode
     assert ep.figures()["start"] == fig["start"] and ep.figures()["genome"] == fig["genome"]
     assert fig["final_distance_m"] == pytest.approx(float(ep.summary.final_distance), abs=1e-3)
     assert fig["fitness"] == pytest.approx(float(ep.summary.fitness), rel=1e-3)
@@ -65,13 +67,18 @@ def test_cli_episode_is_the_api_episode(evaluated, tiny_analyser):
 def test_training_starts_give_back_the_training_fitness(tiny_run):
     """The champion's training fitness is its starts' aggregate (the worst, by default), re-run
     alone by the engine that trained it: exactly (a native episode does not depend on its batch)."""
-    from quadstep.core import evolve, native_rollout
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
 
     run = qs.load(tiny_run[0])
     assert run.meta["engine"] == "native"  # rollout.engine="auto" on a CPU
     k = run.cfg.rollout.n_starts
     starts = evolve.run_starts(run.world, run.cfg, run.seed, "training", run.best.generation)
-    per_start = native_rollout.make(run.world, run.cfg, 1, k).run(run.best_genome[None], starts).fitness
+    per_start = (
+        engines.make(run.world, run.cfg, 1, k, name="native")
+        .run(run.best_genome[None], starts)
+        .summary.fitness
+    )
     assert float(rollout.aggregate(run.cfg, per_start)[0]) == run.best.fitness
     assert run.summary["reevaluation"] == {**run.summary["reevaluation"], "gap": 0.0, "engine": "native"}
 
@@ -88,7 +95,8 @@ def test_native_engine_runs_the_same_gait(evaluated, cache_dir):
 
 
 def test_a_genome_file_replaces_the_best(tiny_run, tmp_path):
-    from quadstep.core import ann, config
+    from quadstep import config
+    from quadstep.model import ann
 
     n = config.default_config().ann.n_genes
     g = np.asarray(ann.prior_mean(config.default_config().ann), np.float32)

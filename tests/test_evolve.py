@@ -5,7 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import evolve, rollout
+from quadstep.evolve import generation as evolve
+from quadstep.evolve import strategies
+from quadstep.model import rollout
 
 
 def _run(ev, mx, rep, n_blocks):
@@ -71,7 +73,7 @@ def test_blocks_past_the_last_generation_are_skipped(tiny_evolver):
 def test_elitist_ga_keeps_its_elites_unchanged():
     import evosax  # noqa: F401
 
-    s = evolve.ElitistGA(10, jnp.zeros(5), num_elites=3, tournament_size=2)
+    s = strategies.ElitistGA(10, jnp.zeros(5), num_elites=3, tournament_size=2)
     p = s.default_params
     pop = jnp.arange(50.0).reshape(10, 5)
     fit = jnp.arange(10.0)[::-1]  # minimised: the last rows are best
@@ -85,12 +87,12 @@ def test_averaging_ga_ranks_its_elites_by_the_mean_of_their_scores():
     """Each generation tells new scores; an elite carried from earlier generations is ranked
     by the mean of all of them, a child by its one score: a good genome with one bad draw
     stays an elite where ElitistGA drops it for a child with one lucky one."""
-    p = evolve.ElitistGA(6, jnp.zeros(2), num_elites=2, tournament_size=2).default_params
+    p = strategies.ElitistGA(6, jnp.zeros(2), num_elites=2, tournament_size=2).default_params
     pop = jnp.arange(12.0).reshape(6, 2)
     gen0 = jnp.array([-10.0, -9, -1, -1, -1, -1])  # minimised: rows 0 and 1 are the best
     gen1 = jnp.array([-4.0, -9, -1, -5, -1, -1])  # row 0 draws badly, child row 3 is lucky
     elites = {}
-    for cls in (evolve.ElitistGA, evolve.AveragingGA):
+    for cls in (strategies.ElitistGA, strategies.AveragingGA):
         s = cls(6, jnp.zeros(2), num_elites=2, tournament_size=2)
         state = s.init(jax.random.key(0), pop, jnp.full(6, jnp.inf), p)
         state = s.tell(jax.random.key(1), pop, gen0, state, p)[0]  # generation 0: the sample
@@ -99,9 +101,9 @@ def test_averaging_ga_ranks_its_elites_by_the_mean_of_their_scores():
         state = s.tell(jax.random.key(3), first, gen1, state, p)[0]
         asked, state = s.ask(jax.random.key(4), state, p)
         elites[cls] = first, asked[:2]
-    first, kept = elites[evolve.ElitistGA]
+    first, kept = elites[strategies.ElitistGA]
     np.testing.assert_array_equal(kept, first[jnp.array([1, 3])])
-    first, kept = elites[evolve.AveragingGA]
+    first, kept = elites[strategies.AveragingGA]
     np.testing.assert_array_equal(kept, first[jnp.array([1, 0])])  # means -9 and -7
     np.testing.assert_array_equal(state.evaluations, [2, 2, 0, 0, 0, 0])  # carried: the elites'
     state = s.tell(jax.random.key(5), asked, jnp.array([-1.0, -10, -1, -1, -1, -1]), state, p)[0]
@@ -111,10 +113,10 @@ def test_averaging_ga_ranks_its_elites_by_the_mean_of_their_scores():
 
 def test_unknown_strategy_suggests_the_nearest():
     with pytest.raises(ValueError, match="Did you mean 'elitist_ga'"):
-        evolve.make_strategy(evolve.GAConfig(strategy="elitist-ga"), 400)
+        strategies.make_strategy(strategies.GAConfig(strategy="elitist-ga"), 400)
 
 
-class NoSelectionGA(evolve.ElitistGA):
+class NoSelectionGA(strategies.ElitistGA):
     """ElitistGA told a shuffled fitness: the same elites, tournaments, crossover and
     mutation, but which genomes pass on is chance.  The control for evolution."""
 
@@ -160,18 +162,18 @@ def with_and_without_selection(tiny_evolver, tiny_world, tiny_cfg, shardings):
 
 
 def test_evolution_beats_generation_0_and_a_run_without_selection(
-    with_and_without_selection, tiny_analyser, tiny_world, tiny_cfg
+    with_and_without_selection, tiny_mjx, tiny_world, tiny_cfg
 ):
     """Evolution, not luck: every genome is scored again from the same 8 fixed starts
     (from keys of their own, not the run's), mean E."""
     (sel, m_sel), (ctrl, _), gen0 = with_and_without_selection
     assert int(sel.generation) == int(ctrl.generation) == GENERATIONS
     fixed = [
-        rollout.sample_starts(tiny_world, tiny_cfg, jax.random.key(k), tiny_analyser.n) for k in (101, 202)
+        rollout.sample_starts(tiny_world, tiny_cfg, jax.random.key(k), tiny_mjx.starts) for k in (101, 202)
     ]
 
     def score(genomes):
-        ev = tiny_analyser.evaluate
+        ev = tiny_mjx.evaluate
         return np.array([np.mean([ev(np.asarray(g), s).summary.fitness for s in fixed]) for g in genomes])
 
     # the best genome at the end beats generation 0's best, from the same starts

@@ -24,7 +24,8 @@ import pytest
 from conftest import TINY_SETS
 
 from quadstep._mjx import mjx
-from quadstep.core import ann, evolve
+from quadstep.evolve import generation as evolve
+from quadstep.model import ann
 from quadstep.runs import checkpoint, rundir
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -53,16 +54,16 @@ INJECTIONS = [
 
 @pytest.mark.parametrize("injection", INJECTIONS)
 def test_an_unstable_episode_stops_at_the_blow_up_and_scores_the_worst(
-    tiny_world, tiny_cfg, tiny_analyser, injection
+    tiny_world, tiny_cfg, tiny_mjx, injection
 ):
     """Per episode (analysis path, same compiled rollout): finite records, frozen from the
     step the physics blew up, fitness 0 (every stable episode scores > 0)."""
     genome = ann.prior_mean(tiny_cfg.ann)
-    starts = evolve.run_starts(tiny_analyser.world, tiny_analyser.cfg, 0, "heldout")
-    calm = tiny_analyser.evaluate(genome, starts)
+    starts = evolve.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
+    calm = tiny_mjx.evaluate(genome, starts)
     assert not calm.summary.unstable.any() and (calm.summary.fitness > 0).all()
 
-    wild = copy.copy(tiny_analyser)  # same compiled function, another model
+    wild = copy.copy(tiny_mjx)  # same compiled function, another model
     wild.mx = mjx.put_model(_unstable_model(tiny_world, **injection))
     s, t = wild.evaluate(genome, starts)
     assert s.unstable.all() and not s.fallen.any() and not s.reached.any()
@@ -127,7 +128,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadstep.runs.atomic import atomic_write
+from quadstep.atomic import atomic_write
 
 target, use_atomic = Path(sys.argv[1]), sys.argv[2] == "atomic"
 big = np.arange(3_000_000, dtype=np.float32)  # 12 MB: a write takes a while
@@ -182,7 +183,7 @@ def test_a_checkpoint_write_killed_at_any_instant_leaves_a_whole_file(tmp_path):
     assert all(atomic)
     assert not all(direct), "the control never tore: the kills missed the writes"
     # the temporaries a kill leaves are cleaned up, and only they
-    from quadstep.runs import atomic
+    from quadstep import atomic
 
     left = sorted(tmp_path.glob(".*.tmp-*"))
     kept = sorted(p for p in tmp_path.iterdir() if p not in left)
@@ -211,7 +212,7 @@ def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
 
 STOP_IN_A_FINALIZER = """
 import os, signal, time
-from quadstep import _cli
+from quadstep.cli import common as _cli
 
 _cli.stop_on_signals()
 
@@ -245,7 +246,7 @@ def test_a_stop_that_lands_in_a_finalizer_is_raised_again():
 
 STOP_AT_EXIT = """
 import os, signal, time
-from quadstep import _cli
+from quadstep.cli import common as _cli
 
 _cli.stop_on_signals()
 
@@ -274,7 +275,7 @@ def test_a_pending_stop_cannot_kill_the_process_once_python_restores_the_handler
 STOP_IN_AN_IMPORT = """
 import importlib, os, signal, time
 
-train = importlib.import_module("quadstep.train")
+train = importlib.import_module("quadstep.cli.train")
 
 
 class Finalized:
@@ -302,7 +303,7 @@ def test_a_stop_that_lands_in_an_extension_s_import_ends_as_a_stop_not_a_traceba
 
 A_COMMAND_S_ENDINGS = """
 import errno, os, signal, time
-from quadstep import _cli
+from quadstep.cli import common as _cli
 
 
 def full_disk(argv):
@@ -635,7 +636,7 @@ def test_a_finished_run_extended_with_more_generations_is_the_longer_run(
     _assert_same_run(out, ref.wait(), GENERATIONS, skip=("validation_success",))
     # and it cannot be shortened again, nor resumed with another setting (refused in this
     # process: the command's own code path, without a second jax start-up)
-    import quadstep.train as train_cli
+    from quadstep.cli import train as train_cli
 
     for args, says in (
         (["--generations", "4"], "extended, not shortened"),

@@ -4,8 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import fitness
-from quadstep.core.world import WorldConfig
+from quadstep.model import fitness
+from quadstep.model.world import WorldConfig
 
 CFG = fitness.FitnessConfig()
 

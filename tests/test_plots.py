@@ -28,7 +28,7 @@ def test_the_cpg_network_alone_runs_the_crawl_the_plot_marks():
     import jax
     import jax.numpy as jnp
 
-    from quadstep.core import cpg
+    from quadstep.model import cpg
 
     cfg = cpg.CPGConfig()
     feed, b = jnp.full(8, -1.0), jnp.full(8, 4.5)
@@ -60,12 +60,13 @@ def test_pitch_is_nose_up_positive():
 
 
 @pytest.fixture(scope="module")
-def prior_episode(tiny_analyser, tiny_cfg):
+def prior_episode(tiny_mjx, tiny_cfg):
     """The prior genome (a crawl from generation 0) from held-out start 0, on MJX."""
-    from quadstep.core import ann, evolve
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import ann
 
-    ev = tiny_analyser.evaluate(
-        ann.prior_mean(tiny_cfg.ann), evolve.run_starts(tiny_analyser.world, tiny_analyser.cfg, 0, "heldout")
+    ev = tiny_mjx.evaluate(
+        ann.prior_mean(tiny_cfg.ann), evolve.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
     )
     return ev.summary, ev.trajectory
 
@@ -120,7 +121,7 @@ def test_fitness_spread_draws_quartiles_when_recorded(tmp_path):
 
 def test_fitness_labels_name_the_configured_aggregate(tmp_path):
     """fitness.png's axis says what a genome's fitness is: the worst start by default."""
-    from quadstep.core import config
+    from quadstep import config
 
     assert config.default_config().rollout.aggregate == "min"
     assert plots.aggregate_label("min") == "worst of its starts"

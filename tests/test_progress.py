@@ -8,7 +8,7 @@ import time
 import pytest
 from conftest import TINY_TRAIN, run_cli
 
-from quadstep.core import config
+from quadstep import config
 from quadstep.runs import progress
 
 ROW = {"generation": 4, "best": 329.3, "mean": 104.9, "best_ever": 330.0, "best_final_distance": 0.49}

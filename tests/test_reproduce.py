@@ -67,7 +67,7 @@ def test_bad_seeds_are_refused(bad, tmp_path):
 
 
 def test_a_finished_seed_is_kept_extended_or_refused_by_its_config(tiny_run):
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.errors import RunError
     from quadstep.studies import reproduction as reproduce
 
@@ -98,7 +98,7 @@ def _seed_dir(tiny_run, tmp_path, name="seed3", finished=True, **meta):
 
 
 def test_an_unfinished_seed_is_resumed_when_its_config_and_seed_match(tiny_run, tmp_path):
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.errors import RunError
     from quadstep.studies import reproduction as reproduce
 
@@ -115,8 +115,8 @@ def test_an_unfinished_seed_is_resumed_when_its_config_and_seed_match(tiny_run, 
 
 @pytest.mark.parametrize("finished", [True, False])
 def test_a_run_of_another_seed_is_refused_naming_both(tiny_run, tmp_path, finished):
-    from quadstep import reproduce as cli
-    from quadstep.core import config
+    from quadstep import config
+    from quadstep.cli import reproduce as cli
     from quadstep.errors import RunError, cli_message
     from quadstep.studies import reproduction as reproduce
 
@@ -130,7 +130,7 @@ def test_a_run_of_another_seed_is_refused_naming_both(tiny_run, tmp_path, finish
 
 
 def test_a_seed_dir_that_holds_no_usable_run_is_refused_clearly(tiny_run, tmp_path):
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.errors import RunError
     from quadstep.studies import reproduction as reproduce
 
@@ -169,7 +169,7 @@ def test_a_seed_dir_that_holds_no_usable_run_is_refused_clearly(tiny_run, tmp_pa
 
 
 def test_every_seed_is_planned_before_any_is_trained(tiny_run, tmp_path):
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.errors import RunError
     from quadstep.studies import reproduction as reproduce
 
@@ -183,7 +183,7 @@ def test_every_seed_is_planned_before_any_is_trained(tiny_run, tmp_path):
 
 
 def test_a_train_made_seed_without_wall_json_is_extended_and_timed_from_run_json(tiny_run, tmp_path):
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.studies import reproduction as reproduce
 
     d = _seed_dir(tiny_run, tmp_path)  # made by python -m quadstep.train: no wall.json
@@ -245,7 +245,7 @@ def _row(seed, ok, native, first, order="FR-FL-HR-HL"):
 
 def test_the_table_counts_successes_by_the_configured_criterion(tmp_path):
     """Rows that succeed and fail, judged by success.rate and heldout_starts from the config."""
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.studies import reproduction
 
     cfg = config.replace(config.default_config(), {"success.rate": 0.5, "success.heldout_starts": 8})

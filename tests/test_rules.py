@@ -1,10 +1,12 @@
-"""The episode rules (``rollout.EpisodeRules``) on constructed sensor sequences.
+"""The episode rules (``rules.Rules``) on constructed sensor sequences, as each engine runs them.
 
-Both engines score an episode with ``EpisodeRules`` alone (MJX's scan and the native
-loop), and the product judges success with ``EpisodeRules.summary`` and
-``success.episode_success``.  Here the rules are fed torso and foot paths built by
-hand (no physics), so every outcome (reached, crossed, the climbing order, falls and
-blow-ups before and after the goal) is known in advance and checked exactly.
+Both engines score an episode with ``rules.Rules`` alone: MJX's scan calls them in JAX,
+the native engine runs the numba kernel generated from them, and the product judges
+success with ``Rules.summary`` and ``success.episode_success``.  Here the rules are fed
+torso and foot paths built by hand (no physics), so every outcome (reached, crossed, the
+climbing order, falls and blow-ups before and after the goal) is known in advance and
+checked exactly, in each of the orders the engines call them in and in the compiled
+native kernel itself.
 """
 
 import functools
@@ -15,7 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import config, controller, rollout, success
+from quadstep import config
+from quadstep import constants as C
+from quadstep.engines import native_kernels
+from quadstep.model import controller, cpg, rules, success
 
 T = 200
 OFFSETS = np.array([0.15, 0.17, -0.15, -0.13])
@@ -91,20 +96,20 @@ def _play(rules, order, s):
     )
     steps = jnp.arange(n, dtype=jnp.int32)
 
-    if order == "mjx":  # rollout.make_rollout: update -> physics -> mark_unstable
+    if order == "mjx":  # engines.mjx.make_rollout: update -> physics -> mark_unstable
 
         def body(ep, x):
             o, foot, top, blew, i = x
-            ep, r, active = rules.update(ep, o, foot, top, i)
+            ep, r, active = rules.update(ep, o, foot, top, i, n)
             return rules.mark_unstable(ep, blew), (r, active)
 
         ep, (r, active) = jax.lax.scan(body, rules.init(jnp.float32), (obs, s.foot, s.top, s.blew_up, steps))
-    else:  # native.Native.run: mark the previous step's blow-up -> update -> physics; mark at the end
+    else:  # the native kernel's: mark the previous step's blow-up -> update -> physics; mark at the end
 
         def body(c, x):
             ep, prev = c
             o, foot, top, blew, i = x
-            ep, r, active = rules.update(rules.mark_unstable(ep, prev), o, foot, top, i)
+            ep, r, active = rules.update(rules.mark_unstable(ep, prev), o, foot, top, i, n)
             return (ep, blew), (r, active)
 
         c0 = (rules.init(jnp.float32), jnp.array(False))
@@ -113,25 +118,51 @@ def _play(rules, order, s):
     return rules.summary(ep), r, active
 
 
-def _play_numpy(rules, s):
-    """The native training engine's loop (``native_rollout``): the rules in NumPy on a batch
-    (here of one episode), update -> physics -> mark_unstable, as MJX's order."""
-    f32 = lambda a: np.asarray(a, np.float32)[None]  # noqa: E731
-    ep, rs, actives = rules.init(np.float32, (1,)), [], []
-    for i in range(s.pos.shape[0]):
-        obs = controller.Observation(
-            goal_local=np.zeros((1, 3), np.float32),
-            step_dx=f32(s.pos[i, 0] - rules.step_x),
-            j1=np.zeros((1, 4), np.float32),
-            up_z=f32(s.up_z[i]),
-            pos=f32(s.pos[i]),
-            heading=f32(s.heading[i]),
-        )
-        ep, r, active = rules.update(ep, obs, f32(s.foot[i]), np.asarray(s.top[i], bool)[None], i)
-        ep = rules.mark_unstable(ep, np.asarray(s.blew_up[i : i + 1], bool))
-        rs.append(r[0])
-        actives.append(active[0])
-    summary = rollout.Summary(*(np.asarray(a)[0] for a in rules.summary(ep)))
+def sensordata(world, pos: np.ndarray, heading: np.ndarray, up_z: float) -> np.ndarray:
+    """The sensordata a torso at ``pos`` with this heading and up z reports (what the rules
+    read; the goal in the torso frame and the joint angles zero, as ``_play`` feeds them)."""
+    sd = np.zeros(world.model.nsensordata)
+    sd[world.sensor[C.SENSOR_POS]] = pos
+    sd[world.sensor[C.SENSOR_HEADING]] = heading
+    sd[world.sensor[C.SENSOR_UP].start + 2] = up_z
+    sd[world.sensor[C.SENSOR_STEP].start] = pos[0] - world.cfg.step_x
+    return sd
+
+
+def _play_kernel(world, kernels, s: Seq):
+    """The compiled native kernel (``native_kernels``: the numba code generated from the rules
+    and the controller), called as MuJoCo's callback calls it, on the Seq: the state of step
+    i reported at callback i (the kernel's one-step delay bypassed: the row's ``prev`` is
+    set to what it reports), a blow-up of step i as an insane state at callback i + 1, and
+    the host's check of the last step at the end.  (Summary, r (T,), active (T,)), float64."""
+    spec, k, c = kernels.spec, kernels.module, kernels.consts
+    n, lay = s.pos.shape[0], spec.row
+    cpgs = cpg.CPGState(np.zeros((1, cpg.N_CPG, 2)), np.zeros((1, cpg.N_CPG, 2)))
+    row = native_kernels.initial_rows(spec, cpgs, np.zeros((1, spec.model.cfg.ann.n_genes)), n)[0]
+    rs, actives = [], []
+    for i in range(n):
+        r = lay.unpack_rows(row)
+        site = np.zeros((spec.n_sites, 3))
+        site[list(spec.model.foot_sites)] = s.foot[i]
+        feet = rules.Feet(np.zeros(4, bool), np.asarray(s.top[i]), np.asarray(s.top[i]))
+        sd = sensordata(world, s.pos[i], s.heading[i], s.up_z[i])
+        now = r.prev._replace(sensordata=sd, foot_xyz=s.foot[i], feet=feet)
+        row = lay.pack(r._replace(prev=now, feet=feet), np)
+        qpos, qvel = np.zeros(spec.nq), np.zeros(spec.nv)
+        qpos[:3] = s.pos[i]
+        if i > 0 and s.blew_up[i - 1]:
+            qvel[0] = 1e3  # past rules.MAX_SPEED
+        rec = np.zeros(spec.record.size)
+        k.step(c["step"], row, sd, site.reshape(-1), qpos, qvel, np.zeros(spec.nu), rec)
+        traj = spec.record.unpack_rows(rec)
+        rs.append(float(traj.reward))
+        actives.append(bool(traj.active))
+    rows = row[None].copy()
+    qpos, qvel = np.zeros((1, spec.nq)), np.zeros((1, spec.nv))
+    qpos[0, :3] = s.pos[-1]
+    qvel[0, 0] = 1e3 if s.blew_up[-1] else 0.0
+    k.last_rows(c["last"], rows, qpos, qvel)
+    summary = jax.tree.map(lambda a: a[0], native_kernels.summaries(kernels, rows))
     return summary, np.array(rs), np.array(actives)
 
 
@@ -142,13 +173,11 @@ def play(tiny_world, tiny_cfg):
     compiled = {}
 
     def run(seq: Seq, at_goal: str = "end", order: str = "mjx"):
-        if order == "numpy":
-            cfg = config.replace(tiny_cfg, {"fitness.at_goal": at_goal})
-            return _play_numpy(rollout.EpisodeRules(tiny_world, cfg, xp=np), seq)
+        cfg = config.replace(tiny_cfg, {"fitness.at_goal": at_goal})
+        if order == "kernel":
+            return _play_kernel(tiny_world, native_kernels.build(tiny_world, cfg), seq)
         if (at_goal, order) not in compiled:
-            cfg = config.replace(tiny_cfg, {"fitness.at_goal": at_goal})
-            rules = rollout.EpisodeRules(tiny_world, cfg)
-            compiled[at_goal, order] = jax.jit(functools.partial(_play, rules, order))
+            compiled[at_goal, order] = jax.jit(functools.partial(_play, rules.Rules(tiny_world, cfg), order))
         arrays = Seq(*(jnp.asarray(a, jnp.float32 if a.dtype.kind == "f" else bool) for a in seq))
         return jax.tree.map(np.asarray, compiled[at_goal, order](arrays))
 
@@ -171,9 +200,9 @@ def first_on_top(seq: Seq) -> np.ndarray:
     return np.where(seq.top.any(0), seq.top.argmax(0), -1)
 
 
-ORDERS = ["mjx", "native", "numpy"]
-"""The call orders the rules are played in: the MJX scan, native.Native (the judge), and the
-native training engine (NumPy on a batch)."""
+ORDERS = ["mjx", "native", "kernel"]
+"""How the rules are played: in JAX in the MJX scan's order and in the native kernel's, and
+by the compiled native kernel itself."""
 
 
 # --- the success path: what the product reports for a walk over the step to the goal ---
@@ -189,9 +218,9 @@ def test_walking_over_the_step_to_the_goal_reaches_crosses_and_succeeds(play, ti
     assert s.reached and s.crossed and not s.fallen and not s.unstable
     assert success.episode_success(s)
     assert s.steps_to_goal == t_goal
-    # eq (9) until the goal, the cap from it to the end of the episode
+    # eq (9) until the goal; the arrival earns the cap for it and every step to the end
     np.testing.assert_allclose(r[:t_goal], ref_r[:t_goal], rtol=1e-5)
-    np.testing.assert_array_equal(r[t_goal:], cap)
+    assert r[t_goal] == cap * (T - t_goal) and (r[t_goal + 1 :] == 0).all()
     np.testing.assert_allclose(s.fitness, ref_r[:t_goal].sum() + cap * (T - t_goal), rtol=1e-5)
     # the episode ended at the goal: the distances are the arrival's
     assert active[: t_goal + 1].all() and not active[t_goal + 1 :].any()
@@ -252,7 +281,7 @@ def test_falling_after_the_goal_keeps_the_cap_and_the_success(play, tiny_world, 
     s, r, active = play(tip(upright, t_goal + 10, up_z), order=order)
     assert s.reached and not s.fallen and success.episode_success(s)
     assert s.fitness == s0.fitness, (float(s.fitness), float(s0.fitness))
-    np.testing.assert_array_equal(r[t_goal:], tiny_cfg.fitness.cap)  # every remaining step
+    assert r[t_goal] == tiny_cfg.fitness.cap * (T - t_goal)  # every remaining step's cap, at once
     np.testing.assert_array_equal(r, r0)
     for f in s._fields:  # the same outcome as staying upright, to the bit
         np.testing.assert_array_equal(getattr(s, f), getattr(s0, f), err_msg=f)
@@ -269,7 +298,7 @@ def test_blowing_up_after_the_goal_keeps_the_cap_and_the_success(play, tiny_worl
         unstable=bool(s.unstable), fitness=float(s.fitness), success=bool(success.episode_success(s))
     )
     assert outcome == dict(unstable=False, fitness=float(s0.fitness), success=True)
-    np.testing.assert_array_equal(r[t_goal:], tiny_cfg.fitness.cap)
+    assert r[t_goal] == tiny_cfg.fitness.cap * (T - t_goal) and (r[t_goal + 1 :] == 0).all()
     for f in s._fields:
         np.testing.assert_array_equal(getattr(s, f), getattr(s0, f), err_msg=f)
 

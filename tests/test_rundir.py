@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from conftest import TINY
 
-import quadstep.train as train  # the command line under test
-from quadstep.runs import atomic, checkpoint, rundir
+from quadstep import atomic
+from quadstep.cli import train  # the command line under test
+from quadstep.runs import checkpoint, rundir
 
 
 def _snapshot(d: Path) -> dict[str, bytes]:
@@ -84,7 +85,7 @@ def test_a_run_that_cannot_start_does_not_touch_the_run_it_would_overwrite(
 
 def test_places_that_cannot_be_written_are_found_before_any_work(finished, tmp_path, capsys):
     """--out or --cache-dir under a regular file: one line, before training or an episode runs."""
-    import quadstep.evaluate as evaluate
+    from quadstep.cli import evaluate
 
     a_file = tmp_path / "a-file"
     a_file.write_text("x")
@@ -203,7 +204,7 @@ def test_plots_and_videos_are_written_whole_or_not_at_all(tmp_path, monkeypatch)
 def test_what_resume_needs_is_in_the_checkpoint(finished):
     """best_history.npz can be rebuilt from the checkpoint: a missing or truncated one does not
     stop a resume."""
-    from quadstep.core import config
+    from quadstep import config
 
     ck_path = checkpoint.listing(finished)[0][1]
     arrays, meta = checkpoint.read(ck_path)

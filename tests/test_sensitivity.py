@@ -8,7 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from quadstep.core import native_rollout, rollout
+from quadstep import engines
+from quadstep.model import rollout
 from quadstep.runs.run import load
 from quadstep.studies import sensitivity
 
@@ -26,8 +27,8 @@ def test_replicate_zero_is_the_genome_and_the_others_are_perturbed(tiny_world, t
     g, starts = genome_and_starts
     s = sensitivity.spread(jax.random.key(0), tiny_world, tiny_cfg, g, starts, replicates=3, ulps=100_000)
     assert s.success.shape == s.fitness.shape == (3, 3) and s.counts.shape == (3,)
-    alone = native_rollout.NativeRollout(tiny_world, tiny_cfg, 1, 3).run(g[None], starts)
-    np.testing.assert_array_equal(s.fitness[0], alone.fitness[0])
+    alone = engines.make(tiny_world, tiny_cfg, 1, 3, name="native").evaluate(g, starts)
+    np.testing.assert_array_equal(s.fitness[0], alone.summary.fitness)
     assert (s.fitness[1:] != s.fitness[0]).any(axis=1).all()  # each replicate has its own noise
 
 
@@ -59,7 +60,7 @@ def test_the_cli_tabulates_a_run(tiny_run, tmp_path, capsys):
     assert cli.main([str(run_dir), "--replicates", "2", "--starts", "validation", "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())
     assert row["starts"] == "validation" and len(row["replicates"]) == 2 and row["ulps"] == 1
-    assert set(row["paths"]) == {"numpy", "jax"} and row["n"] == load(run_dir).cfg.ga.champion_starts
+    assert set(row["paths"]) == {"native"} and row["n"] == load(run_dir).cfg.ga.champion_starts
     assert "| seed | starts | bar |" in capsys.readouterr().out
     # a bad directory after a good one: an error line, and the good row is kept
     assert cli.main([str(run_dir), str(tmp_path / "nothing"), "--replicates", "1", "--out", str(out)]) == 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from quadstep._mjx import mjx
-from quadstep.core import evolve
+from quadstep.evolve import generation as evolve
 
 
 def _two_blocks(ev, mx, put):

@@ -10,15 +10,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadstep.core import config, evolve
+from quadstep import config
 from quadstep.errors import RunError
+from quadstep.evolve import generation as evolve
 from quadstep.studies import strategies as st
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_every_arm_makes_a_valid_config_of_the_same_budget():
-    from quadstep.core import rollout
+    from quadstep.model import rollout
 
     for a in st.ARMS:
         for setting in a.search or ({},):
@@ -30,12 +31,10 @@ def test_every_arm_makes_a_valid_config_of_the_same_budget():
     assert st.arm_config(st.arm("default")).ga.strategy == "averaging_ga"
     # the arms measured before the default's 64 genomes keep the 128 they ran with
     assert st.arm_config(st.arm("default")).ga.population == 64
-    # population_64 is the default with the NumPy controller and unstaged check every arm before it ran with
+    # population_64 is the default with the unstaged check every arm before it ran with
     before = st.arm_config(st.arm("default")).replace(st.MEASURED_BEFORE)
     assert config.to_dict(st.arm_config(st.arm("population_64"))) == config.to_dict(before)
-    default = st.arm_config(st.arm("default"))
-    assert (default.rollout.native_controller, default.ga.check_first_starts) == ("auto", 8)
-    assert all(st.arm_config(a).rollout.native_controller == "numpy" for a in st.ARMS if a.name != "default")
+    assert st.arm_config(st.arm("default")).ga.check_first_starts == 8
     staged = {a.name for a in st.ARMS if st.arm_config(a).ga.check_first_starts}
     assert staged == {"default", "check_first_8"}
     small = st.arm_config(st.arm("population_32"))

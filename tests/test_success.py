@@ -9,7 +9,7 @@ its Summary are checked on their own.
 import numpy as np
 import pytest
 
-from quadstep.core import success
+from quadstep.model import success
 
 
 def test_order_from_first_steps_sorts_the_legs_by_first_touch():

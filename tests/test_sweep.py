@@ -14,10 +14,10 @@ import signal
 import numpy as np
 import pytest
 
-from quadstep.core import config
+from quadstep import config
 from quadstep.errors import ConfigError, RunError
 from quadstep.runs import checkpoint, rundir, training
-from quadstep.sweep import SweepInterrupted, sweep
+from quadstep.runs.sweeping import SweepInterrupted, sweep
 
 SEEDS = (0, 1, 2)
 
@@ -36,18 +36,18 @@ def cfg(tiny_cfg):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def one_analyser(tiny_analyser):
-    """Every judgement in this module runs on the session's compiled MJX analysis rollout
-    (tiny_analyser: the same world and episodes, 4 starts), with the run's own config."""
-    from quadstep.core import analysis
+def one_mjx(tiny_mjx):
+    """Every judgement in this module runs on the session's compiled MJX recording (tiny_mjx:
+    the same world and episodes, 4 starts), with the run's own config."""
+    from quadstep.engines import mjx
 
-    def shared(world, cfg, n=None):
-        an = copy.copy(tiny_analyser)
+    def shared(world, cfg, population=1, starts=None, record=None):
+        an = copy.copy(tiny_mjx)
         an.cfg = cfg
         return an
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(analysis, "Analyser", shared)
+        mp.setattr(mjx, "MJXEngine", shared)
         yield
 
 
@@ -165,8 +165,9 @@ def test_a_mutation_std_per_run_is_the_run_with_that_config_to_the_last_bit(cfg)
     success) keeps its state bit for bit while the others evolve."""
     import jax
 
-    from quadstep.core import evolve, world
-    from quadstep.core import sweep as core_sweep
+    from quadstep.evolve import generation as evolve
+    from quadstep.evolve import sweep as core_sweep
+    from quadstep.model import world
 
     w = world.load(cfg.world)
     cfgs = [config.replace(cfg, {"ga.mutation_std": v}) for v in (0.05, 0.2)]

@@ -8,10 +8,12 @@ import mujoco
 import numpy as np
 import pytest
 
+from quadstep import config, engines
 from quadstep import constants as C
-from quadstep.core import ann, config, controller, evolve, native_rollout, rollout, success, terrain
-from quadstep.core import world as world_mod
 from quadstep.errors import ConfigError
+from quadstep.evolve import generation as evolve
+from quadstep.model import ann, controller, rollout, rules, success, terrain
+from quadstep.model import world as world_mod
 
 STAIRS = {"world.terrain": "stairs", "world.goal_x": 1.6}
 SLOPE = {"world.terrain": "slope", "world.step_x": 1.0, "world.goal_x": 1.5}
@@ -169,17 +171,17 @@ def test_drawn_terrains_run_natively_as_each_terrain_alone(kind, updates):
     w = world_mod.load(cfg.world)
     starts = jax.tree.map(np.asarray, rollout.sample_starts(w, cfg, jax.random.key(5), 3))
     genomes = _walker(cfg, 2)
-    together = native_rollout.NativeRollout(w, cfg, 2, 3, nthread=1).run(genomes, starts)
+    together = engines.make(w, cfg, 2, 3, name="native", nthread=1).run(genomes, starts).summary
     for k in range(3):
         one = _alone(cfg, starts.terrain.ratio[k], starts.terrain.face_x[k])
         start = rollout.Start(starts.qpos[k : k + 1], jax.tree.map(lambda a: a[k : k + 1], starts.cpg))  # noqa: B023
-        alone = native_rollout.NativeRollout(world_mod.load(one.world), one, 2, 1, nthread=1).run(
+        alone = engines.make(world_mod.load(one.world), one, 2, 1, name="native", nthread=1).run(
             genomes, start
         )
-        for f, a, b in zip(rollout.Summary._fields, together, alone, strict=True):
-            # to float32 rounding: on some CPUs the controller's matrix products round a batch
-            # of 3 otherwise than a batch of 1 (an ulp of 4 s episodes' figures on an AVX2 AMD
-            # EPYC, 17 Dec 2026; bit for bit on the Intel Xeon before)
+        for f, a, b in zip(rules.Summary._fields, together, alone.summary, strict=True):
+            # the same episode: its terrain's fields are that world's, bit for bit, and the
+            # rules read the drawn face and top as that world's constants; to the last ulp of
+            # a float32 figure, as their float64 constants are summed in another order
             np.testing.assert_allclose(
                 np.asarray(a)[:, k], np.asarray(b)[:, 0], rtol=1e-5, atol=1e-5, err_msg=f
             )
@@ -192,15 +194,15 @@ def test_a_batch_gets_the_worlds_terrain_back():
     drawn = jax.tree.map(np.asarray, rollout.sample_starts(w, cfg, jax.random.key(5), 2))
     plain = rollout.Start(drawn.qpos, drawn.cpg)
     genomes = _walker(cfg, 2)
-    engine = native_rollout.NativeRollout(w, cfg, 2, 2, nthread=1)
+    engine = engines.make(w, cfg, 2, 2, name="native", nthread=1)
     engine.run(genomes, drawn)
-    again = engine.run(genomes, plain)
-    fresh = native_rollout.NativeRollout(w, cfg, 2, 2, nthread=1).run(genomes, plain)
+    again = engine.run(genomes, plain).summary
+    fresh = engines.make(w, cfg, 2, 2, name="native", nthread=1).run(genomes, plain).summary
     for a, b in zip(again, fresh, strict=True):
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_analyser):
+def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_mjx):
     """MJX computes a drawn terrain's fields in float32, within an ulp of its compiled
     world's, and an episode on the drawn terrain is the episode on that world, to float32's
     rounding; the terrain study's judge, end to end."""
@@ -228,9 +230,7 @@ def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_analyser):
     # the paper's step drawn (0.25 leg B at 0.6 m) against the tiny world, which is that step
     i = study.HEIGHTS.index(0.25)
     drawn = jax.tree.map(lambda a: a[i * n : (i + 1) * n], got["mjx"][0])
-    own = tiny_analyser.evaluate(
-        run.best_genome, study.drawn_starts(run, np.array([0.25]))._replace(terrain=None)
-    )
+    own = tiny_mjx.evaluate(run.best_genome, study.drawn_starts(run, np.array([0.25]))._replace(terrain=None))
     np.testing.assert_allclose(drawn.final_distance, own.summary.final_distance, atol=1e-4)
     np.testing.assert_allclose(drawn.fitness, own.summary.fitness, rtol=1e-4)
     # and the engines as close as they are without drawn terrains (MJX float32, native float64)
@@ -264,12 +264,12 @@ def test_optional_inputs_grow_the_network_and_read_the_ground():
     mujoco.mj_forward(w.model, d)
     obs = controller.observe(w, d.sensordata.astype(np.float32))
     feet = d.site_xpos[w.ids(mujoco.mjtObj.mjOBJ_SITE, C.FOOT_SITES)].astype(np.float32)
-    pitch, *contacts, ahead = controller.sense(w, cfg.ann, obs, feet, xp=np)
+    pitch, *contacts, ahead = np.asarray(controller.sense(w, cfg.ann, obs, feet))
     assert abs(pitch) < 0.1 and contacts == [1.0] * 4 and ahead == 0.0
     # 0.3 m before the step's face, facing it: the ground ahead is the step, 1/4 of leg B up
     near = obs._replace(pos=np.array([0.45, 0.0, 0.2], np.float32))
-    assert controller.sense(w, cfg.ann, near, feet + 2.0, xp=np)[-1] == pytest.approx(0.25)
-    assert (controller.sense(w, cfg.ann, near, feet + 2.0, xp=np)[1:5] == 0).all()  # feet in the air
+    assert float(controller.sense(w, cfg.ann, near, feet + 2.0)[-1]) == pytest.approx(0.25)
+    assert (np.asarray(controller.sense(w, cfg.ann, near, feet + 2.0))[1:5] == 0).all()  # feet in the air
 
 
 def test_a_checkpoint_from_before_the_terrain_fields_is_of_todays_config():
@@ -303,7 +303,7 @@ def test_the_study_finds_where_failures_fail_and_the_highest_climb():
     traj = rollout.Trajectory(**{f: np.zeros((b, t)) for f in rollout.Trajectory._fields})._replace(
         foot_pos=foot, active=np.ones((b, t), bool), ctrl=ctrl, qpos_joints=np.zeros((b, t, 12), np.float32)
     )
-    summary = rollout.Summary(*[np.zeros(b, bool)] * len(rollout.Summary._fields))._replace(
+    summary = rules.Summary(*[np.zeros(b, bool)] * len(rules.Summary._fields))._replace(
         fallen=np.array([True, False, False])
     )
     got = study.limits(w, summary, traj, np.array([False, False, True]))

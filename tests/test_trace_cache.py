@@ -91,23 +91,27 @@ def test_a_program_export_refuses_is_jitted_as_it_is(tmp_path, monkeypatch):
     assert out["n"][1].tolist() == [1, 2, 3]
 
 
-def test_a_new_analyser_loads_the_analysis_rollout_and_matches(
-    tiny_analyser, tiny_world, tiny_cfg, monkeypatch
+def test_a_new_mjx_recording_loads_the_traced_rollout_and_matches(
+    tiny_mjx, tiny_world, tiny_cfg, monkeypatch
 ):
-    """The MJX analysis rollout's entry (written by tiny_analyser's first call) serves a new
-    Analyser of the same settings without tracing, with the same episodes bit for bit."""
-    from quadstep.core import analysis, ann, evolve
+    """The MJX recording's entry (written by tiny_mjx's first call) serves a new MJX engine
+    of the same settings without tracing, with the same episodes bit for bit."""
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import ann
 
     starts = jax.tree.map(
-        lambda x: x[: tiny_analyser.n], evolve.run_starts(tiny_world, tiny_cfg, 0, "validation")
+        lambda x: x[: tiny_mjx.starts], evolve.run_starts(tiny_world, tiny_cfg, 0, "validation")
     )
     genome = np.asarray(ann.sample(tiny_cfg.ann, jax.random.key(3), 1)[0])
-    ref = tiny_analyser.evaluate(genome, starts)
+    ref = tiny_mjx.evaluate(genome, starts)
 
     def no_trace(*a, **k):
         raise AssertionError("traced again: the entry was not used")
 
     monkeypatch.setattr(jax.export, "export", no_trace)
-    ev = analysis.Analyser(tiny_world, tiny_cfg, n=tiny_analyser.n).evaluate(genome, starts)
+    ev = engines.make(tiny_world, tiny_cfg, 1, tiny_mjx.starts, name="mjx", record=True).evaluate(
+        genome, starts
+    )
     for a, b in zip(jax.tree.leaves(ev), jax.tree.leaves(ref), strict=True):
         np.testing.assert_array_equal(a, b)

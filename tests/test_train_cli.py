@@ -83,7 +83,7 @@ def test_config_json_is_the_resolved_config_and_reloads(tiny_run, tmp_path, cach
     out, _ = tiny_run
     d = json.loads((out / "config.json").read_text())
     assert d["ga"]["population"] == 8 and d["rollout"]["n_starts"] == 2
-    from quadstep.core import config
+    from quadstep import config
 
     cfg = config.load(out / "config.json")
     assert cfg.rollout.episode_seconds == 1.0

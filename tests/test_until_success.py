@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from quadstep.core import config
+from quadstep import config
 from quadstep.errors import ConfigError
 from quadstep.runs import rundir, until_success
 
@@ -76,10 +76,10 @@ def unstopped_rows():
 
     import jax
 
-    from quadstep.core import evolve
-    from quadstep.core import world as world_mod
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import world as world_mod
 
-    train = importlib.import_module("quadstep.train")
+    train = importlib.import_module("quadstep.cli.train")
     cfg = train.resolve_config(train.build_parser().parse_args([*EASY, "--generations", "8"]))
     ev = evolve.Evolver(world_mod.load(cfg.world), cfg, seed=3, engine="native")
     state, rows = ev.init(), []
@@ -155,8 +155,9 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     """ga.check_first_starts: every candidate runs from the first starts, and from the rest
     only those that can still reach ga.stop_rate; a candidate's rate depends on its genome
     only, not on the candidates checked with it (a resumed run checks what it did)."""
-    from quadstep.core import ann, native_rollout, success
-    from quadstep.core import world as world_mod
+    from quadstep import engines
+    from quadstep.model import ann
+    from quadstep.model import world as world_mod
 
     easy = {"world.step_x": 0.31, "world.goal_x": 0.9, "world.step_height_ratio": 0.05}
     cfg = config.default_config().replace(
@@ -172,8 +173,10 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     check = until_success.SuccessCheck(w, cfg, seed=1)
     assert (check.first, check.need) == (4, 5)  # 5 of 8 reach 0.625: 1 of the first 4 at least
     got = check._validation(list(genomes))
-    first = success.episode_success(
-        native_rollout.make(w, cfg, 9, 4).run(genomes, until_success._take(check.starts, slice(0, 4)))
+    first = (
+        engines.make(w, cfg, 9, 4, name="native")
+        .run(genomes, until_success._take(check.starts, slice(0, 4)))
+        .success
     )  # (9, 4), as the check's first stage runs them
     alive = first.sum(axis=1) >= 1
     assert 0 < alive.sum() < 9, f"{alive.sum()} of 9 candidates can pass: the test needs some of each"
@@ -188,7 +191,7 @@ def test_the_first_starts_leave_out_only_candidates_that_cannot_pass():
     # no staging: one batch of every start, the rate of all of them
     whole = until_success.SuccessCheck(w, cfg.replace(**{"ga.check_first_starts": 0}), seed=1)
     assert whole.first == 8 and whole.rest_engines == {}
-    ok = success.episode_success(native_rollout.make(w, cfg, 9, 8).run(genomes, check.starts))
+    ok = engines.make(w, cfg, 9, 8, name="native").run(genomes, check.starts).success
     np.testing.assert_array_equal(whole._validation(list(genomes)), ok.mean(axis=1))
 
 
@@ -231,7 +234,7 @@ def test_a_saved_config_without_the_field_ran_every_generation(tmp_path):
 def test_the_confirmation_starts_are_their_own(tiny_world, tiny_cfg):
     """The confirmation starts are drawn from their own key: not the validation starts, not
     the held-out ones, and the same for the same seed (a resumed run checks what it did)."""
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     cfg = tiny_cfg.replace(**{"ga.champion_starts": 4, "ga.confirm_starts": 4, "success.heldout_starts": 4})
     sets = {w: np.asarray(evolve.run_starts(tiny_world, cfg, 5, w).qpos) for w in ("validation", "heldout")}
@@ -246,7 +249,7 @@ def test_the_confirmation_starts_are_their_own(tiny_world, tiny_cfg):
 def test_the_flag_sets_the_field():
     import importlib
 
-    train = importlib.import_module("quadstep.train")  # the module (quadstep.train is also the function)
+    train = importlib.import_module("quadstep.cli.train")
     p = train.build_parser()
     assert train.resolve_config(p.parse_args(["--no-until-success"])).ga.until_success is False
     assert train.resolve_config(p.parse_args(["--until-success"])).ga.until_success is True

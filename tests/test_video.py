@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from quadstep.core import config
+from quadstep import config
 from quadstep.viz import video
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -148,7 +148,7 @@ def test_without_an_opengl_context_the_error_says_to_use_egl():
     env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
     env["MUJOCO_GL"] = "glfw"  # needs a display, which there is none of
     code = (
-        "from quadstep.core import world\nfrom quadstep.viz import video\n"
+        "from quadstep.model import world\nfrom quadstep.viz import video\n"
         "w = world.load()\n"
         "try:\n"
         "    next(video.render(w, w.model.qpos0[None]))\n"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadstep import constants as C
-from quadstep.core import world
+from quadstep.model import world
 
 
 @pytest.fixture(scope="module")

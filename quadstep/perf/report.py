@@ -12,7 +12,7 @@ import json
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
 
 
 def fmt_bytes(n: float | None) -> str:
@@ -76,14 +76,6 @@ def warm_start_line(mj: dict[str, Any], probe: dict[str, Any]) -> str:
         f"  compile: cold {mj['compile_s']:.1f} s (+ trace {mj['trace_s']:.1f} s); warm, in a fresh "
         f"process: compile {probe['compile_s']:.1f} s (+ trace {probe['trace_s']:.1f} s, imports "
         f"{probe['import_s']:.1f} s; process {probe['process_wall_s']:.1f} s)"
-    )
-
-
-def native_split_line(nt: dict[str, Any], controller: str) -> str:
-    """Where a native row's time goes: the controller, physics, the rest (s per generation)."""
-    return (
-        f"  native split: {controller} {nt['controller_s']:.2f} s, physics {nt['physics_s']:.2f} s, "
-        f"the rest {nt['host_s']:.2f} s"
     )
 
 

@@ -11,15 +11,11 @@
   on CPU this is the peak the generation allocates; on a GPU also the device's
   own peak counter).
 * **native**: the native training step (``evolve.Evolver`` with
-  ``engine="native"``, ``quadstep.core.native_rollout``): the same MJCF and
-  settings on native MuJoCo (float64, ``mujoco.batch.Batch`` on every core),
-  closed loop with the same controller and episode rules in NumPy over the
-  whole batch, no JAX call inside the episode.  The strongest peer a CPU user
-  could write, and the engine ``rollout.engine="auto"`` trains with on CPU.  Its
-  time is split into the NumPy controller and rules, the physics and the rest.
-* **native, JAX controller per step** (``quadstep.core.native.Native``): the
-  weaker peer, the jitted JAX controller (and MJX collision for the contacts)
-  called once per control step; the judge's native engine.
+  ``engine="native"``, ``quadstep.engines.native``): the same MJCF and settings on
+  native MuJoCo (float64, ``mujoco.batch.Batch`` on every core), the model's step
+  compiled into MuJoCo's threads, no JAX call inside the episode; the engine
+  ``rollout.engine="auto"`` trains with on CPU.  Its time is split into the physics
+  (with the controller inside it) and the rest.
 * **profile**: the physics alone (no controller, constant targets) in both
   engines, to show where each one's time goes.  The native one-call row (the
   whole episode in one ``Batch.step``) is the open-loop ceiling: what this
@@ -46,20 +42,11 @@ from typing import TYPE_CHECKING, Any
 
 from quadstep import devices
 from quadstep.perf import report
-from quadstep.perf.timing import (
-    NATIVE_JAX,
-    NATIVE_NUMPY,
-    machine,
-    measure,
-    prepare_generation,
-    prepare_native_jax,
-    prepare_physics,
-    warm_start,
-)
+from quadstep.perf.timing import machine, measure, prepare_generation, prepare_physics, warm_start
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.model.world import World
 
 Log = Callable[[str], Any]
 
@@ -99,9 +86,9 @@ def run(s: BenchSettings, log: Log = print) -> dict[str, Any]:
     """
     import jax
 
-    from quadstep.core import config as config_mod
-    from quadstep.core import rollout
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep.model import rollout
+    from quadstep.model import world as world_mod
 
     tmp = None
     cache_dir = s.cache_dir
@@ -128,18 +115,15 @@ def _nthread(s: BenchSettings) -> int:
 
 
 def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict[str, Any]:
-    """The main rows (the MJX and native training steps, the native peer with a JAX
-    controller, physics only), the warm starts, logged; main, the ratios, default_engine."""
-    from quadstep.core import config as config_mod
-    from quadstep.core import rollout
+    """The main rows (the MJX and native training steps, physics only), the warm starts,
+    logged; main, the ratios, default_engine."""
+    from quadstep import config as config_mod
+    from quadstep import engines
 
-    default = rollout.resolve_engine("auto")
+    default = engines.resolve("auto")
     items = [prepare_generation(world, s.cfg, s.n_devices, "mjx")]
     if s.native:
         items.append(prepare_generation(world, s.cfg, s.n_devices, "native"))
-        numpy_cfg = config_mod.replace(s.cfg, {"rollout.native_controller": "numpy"})
-        items.append(prepare_generation(world, numpy_cfg, s.n_devices, "native")._replace(name=NATIVE_NUMPY))
-        items.append(prepare_native_jax(world, s.cfg, _nthread(s)))
     if s.profile:
         items.extend(prepare_physics(world, s.cfg, s.n_devices, _nthread(s)))
     rows = measure(items, s.repeats)
@@ -151,23 +135,13 @@ def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict
         r = by[engine]
         label = f"MJX, {r['devices']} device(s)" if engine == "mjx" else f"native, {r['threads']} threads"
         log(report.row_line(label, r))
-        if engine == "native" and r["controller"] == "threads":  # inside the physics' calls
+        if engine == "native":  # the controller runs inside the physics' calls
             log(
                 f"  native split: physics with the controller in its threads {r['physics_s']:.2f} s, the rest {r['host_s']:.2f} s"
             )
-        elif engine == "native":
-            log(report.native_split_line(r, "NumPy controller and rules"))
         # a fresh process, so that the cache (not this process's memory) is what makes it warm
         r["warm_start"] = warm_start(config_mod.to_dict(s.cfg), cache_dir, r["devices"], engine)
         log(report.warm_start_line(r, r["warm_start"]))
-    if NATIVE_NUMPY in by:
-        log(report.row_line(NATIVE_NUMPY, by[NATIVE_NUMPY]))
-        log(report.native_split_line(by[NATIVE_NUMPY], "NumPy controller and rules"))
-        res["native_over_numpy"] = by["native"]["env_steps_per_s"] / by[NATIVE_NUMPY]["env_steps_per_s"]
-        log(f"native / its NumPy-controller peer: {res['native_over_numpy']:.2f}x")
-    if NATIVE_JAX in by:
-        log(report.row_line(NATIVE_JAX, by[NATIVE_JAX]))
-        log(report.native_split_line(by[NATIVE_JAX], "JAX controller call"))
     if "native" in by:
         mj, nt = by["mjx"], by["native"]
         res["mjx_over_native"] = mj["env_steps_per_s"] / nt["env_steps_per_s"]
@@ -194,7 +168,7 @@ OPEN_LOOP_CEILING = "native physics only, one call"
 
 def _scaling(world: World, s: BenchSettings, log: Log) -> list[dict[str, Any]]:
     """The rows over population (short episodes), then over episode length, logged."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     cfg = s.cfg
     k = cfg.rollout.n_starts
@@ -234,7 +208,7 @@ def _scaling_row(world: World, cfg: Config, key: str, value: float, s: BenchSett
 def _terrain_rows(world: World, s: BenchSettings, log: Log) -> dict[str, Any]:
     """Each engine's training step on the fixed step and with a terrain drawn per episode,
     timed round-robin together; the rows and drawn over fixed (env-steps/s), logged."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     drawn_cfg = config_mod.replace(s.cfg, {"rollout.random_terrain": True})
     engines = ("mjx", "native") if s.native else ("mjx",)

@@ -28,8 +28,8 @@ from quadstep import devices
 from quadstep.errors import BenchError
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.model.world import World
 
 PROBE_COMMAND = ("-m", "quadstep.bench", "--compile-probe")
 """How ``warm_start`` re-invokes the bench in a fresh process (the hidden sub-mode)."""
@@ -99,7 +99,7 @@ class Generation:
     def __init__(self, world: World, cfg: Config, n_devices: int | None, engine: str = "mjx"):
         import jax
 
-        from quadstep.core import evolve
+        from quadstep.evolve import generation as evolve
 
         batch, rep = evolve.shardings(engine, n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
@@ -178,9 +178,9 @@ def measure(items: list[Timed], repeats: int) -> list[dict[str, Any]]:
 def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine: str = "mjx") -> Timed:
     """The training step of an engine (one generation per call: ask, the episodes, tell),
     compiled; info has its devices, trace and compile s and memory bytes.  The native
-    engine's calls also report their split, s: controller_s (NumPy's; 0 in MuJoCo's threads),
-    physics_s, host_s; its info names the controller ("threads" or "numpy")."""
-    from quadstep.core import rollout
+    engine's calls also report their split, s: physics_s (``Batch.step``, the controller in
+    MuJoCo's threads inside it), host_s (the rest of the episodes' call)."""
+    from quadstep.model import rollout
 
     gen = Generation(world, cfg, n_devices, engine)
     native = gen.evolver.native
@@ -193,53 +193,23 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
 
     info = {"devices": gen.n_devices, "trace_s": gen.trace_s, "compile_s": gen.compile_s, **gen.memory}
     if native:
-        from quadstep.core import native_threads
-
         info["threads"] = native.batch.nthread
-        info["controller"] = "threads" if isinstance(native, native_threads.ThreadedRollout) else "numpy"
     peak = _device_peak()
     if peak and engine == "mjx":
         info["device_peak_bytes"] = peak
     return Timed(engine, call, rollout.env_steps_per_generation(cfg), info)
 
 
-def _population(world: World, cfg: Config) -> tuple[Any, Any]:
-    """One genome and one start per episode (population x starts), as make_evaluate lays them out.
-
-    Returns (genomes (P*K, n_genes), starts with fields (P*K, ...)), genome-major.
-    """
+def _starts(world: World, cfg: Config) -> Any:
+    """One start per episode of a generation (population x starts, genome-major), as a
+    generation lays them out: fields (P*K, ...)."""
     import jax
 
-    from quadstep.core import ann, rollout
+    from quadstep.model import ann, rollout
 
     p, k = cfg.ga.population, cfg.rollout.n_starts
     genomes = ann.sample(cfg.ann, jax.random.key(0), p)
-    starts = rollout.sample_starts(world, cfg, jax.random.key(1), k)
-    return rollout.pair_up(genomes, starts)
-
-
-def prepare_native_jax(world: World, cfg: Config, nthread: int) -> Timed:
-    """The same episodes on native MuJoCo with the jitted JAX controller called once per
-    step (``native.Native``, the judge's engine; the weaker peer); each call's extras are
-    its split, s: controller_s, physics_s, host_s."""
-    from quadstep.core import native, rollout
-
-    flat_g, flat_s = _population(world, cfg)
-    nat = native.Native(world, cfg, len(flat_g), nthread=nthread)
-
-    def call():
-        nat.run(flat_g, flat_s)
-        return {f"{k}_s": v for k, v in nat.timing.items()}
-
-    steps = len(flat_g) * rollout.n_steps(cfg)
-    return Timed(NATIVE_JAX, call, steps, {"threads": nat.batch.nthread})
-
-
-NATIVE_JAX = "native, JAX controller per step"
-"""The row of ``prepare_native_jax``."""
-NATIVE_NUMPY = "native, NumPy controller"
-"""The native training step with ``rollout.native_controller="numpy"`` (``native_rollout``),
-beside the default's controller in MuJoCo's threads (``native_threads``)."""
+    return rollout.pair_up(genomes, rollout.sample_starts(world, cfg, jax.random.key(1), k))[1]
 
 
 def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: int) -> list[Timed]:
@@ -250,9 +220,9 @@ def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: i
 
     from quadstep import _mjx
     from quadstep._mjx import mjx
-    from quadstep.core import rollout
+    from quadstep.model import rollout
 
-    _, starts = _population(world, cfg)
+    starts = _starts(world, cfg)
     n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
     batch, rep = devices.batch_shardings(n_devices)
     mx = _mjx.put_model(world.model)
@@ -332,8 +302,8 @@ def compile_probe(
     the compiled step is ready to run its first generation.
     """
     t0 = time.perf_counter()
-    from quadstep.core import config as config_mod
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep.model import world as world_mod
 
     devices.enable_compilation_cache(cache_dir)
     cfg = config_mod.from_dict(json.loads(source.read()))

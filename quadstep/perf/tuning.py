@@ -23,8 +23,8 @@ from quadstep.errors import BenchError
 from quadstep.perf.timing import measure, prepare_generation
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.model.world import World
 
 TUNING = (
     ("as configured", ()),
@@ -76,7 +76,7 @@ def load_genome(path: str | None, cfg: Config) -> tuple[np.ndarray, str]:
 
     Raises BenchError if the file cannot be read or holds a genome of another size.
     """
-    from quadstep.core import ann
+    from quadstep.model import ann
 
     if not path:
         return np.asarray(
@@ -179,14 +179,17 @@ def _quality(
     """
     import jax
 
-    from quadstep.core import analysis, native, rollout, success
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
+    from quadstep import engines
+    from quadstep.model import rollout, success
 
     k = s.starts
     qcfg = config_mod.replace(cfg, {"rollout.episode_seconds": s.episode_s})
     starts = rollout.sample_starts(world, qcfg, jax.random.key(QUALITY_SEED), k)
-    ev_m = analysis.Analyser(world, qcfg, n=k).evaluate(s.genome, starts)
-    ev_n = native.evaluate(world, qcfg, s.genome, starts, nthread=nthread, record=True)
+    ev_m = engines.make(world, qcfg, 1, k, name="mjx", record=True).evaluate(s.genome, starts)
+    ev_n = engines.make(world, qcfg, 1, k, name="native", record=True, nthread=nthread).evaluate(
+        s.genome, starts
+    )
     t = ev_m.trajectory
     return {
         "setting": label,
@@ -212,9 +215,10 @@ def _reference(s: TuningSettings, nthread: int) -> dict:
     """
     import jax
 
-    from quadstep.core import config as config_mod
-    from quadstep.core import native, rollout, success
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep import engines
+    from quadstep.model import rollout, success
+    from quadstep.model import world as world_mod
 
     ref_cfg = config_mod.override(
         s.cfg,
@@ -229,7 +233,9 @@ def _reference(s: TuningSettings, nthread: int) -> dict:
     )
     ref_world = world_mod.load(ref_cfg.world)
     ref_starts = rollout.sample_starts(ref_world, ref_cfg, jax.random.key(QUALITY_SEED), s.starts)
-    ev_r = native.evaluate(ref_world, ref_cfg, s.genome, ref_starts, nthread=nthread)
+    ev_r = engines.make(ref_world, ref_cfg, 1, s.starts, name="native", nthread=nthread).evaluate(
+        s.genome, ref_starts
+    )
     return {
         "fitness": float(ev_r.summary.fitness.mean()),
         "success": float(success.episode_success(ev_r.summary).mean()),
@@ -276,8 +282,8 @@ def tuning(s: TuningSettings, log: Callable[[str], Any] = print) -> dict[str, An
     tuning_rows (``measure``'s rows), reference (``_reference``) and genome (its source).
     Raises BenchError for a setting index outside ``TUNING``.
     """
-    from quadstep.core import config as config_mod
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep.model import world as world_mod
 
     if any(not 0 <= i < len(TUNING) for i in s.settings):
         raise BenchError(f"settings={list(s.settings)}: indices go from 0 to {len(TUNING) - 1}")

@@ -36,17 +36,17 @@ from typing import Any
 
 import numpy as np
 
+from quadstep import atomic
 from quadstep.errors import CheckpointError
-from quadstep.runs import atomic
+from quadstep.versions import CHECKED
 
 FORMAT = 1
 CKPT_DIR = "checkpoints"
 KEEP = 3
 """Checkpoints kept (the newest ones); older ones are removed after a new one is durable."""
 _NAME = re.compile(r"^ckpt-(\d{6,})\.npz$")
-VERSION_KEYS = ("quadstep", "jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "evosax", "numba")
-"""Package versions that must match for a resumed run to continue bit for bit (those the
-checkpoint recorded: one written before a key was recorded is not checked on it)."""
+VERSION_KEYS = CHECKED
+"""Package versions that must match for a resumed run to continue bit for bit (``quadstep.versions``)."""
 
 
 # ----------------------------------------------------------------------------- state <-> arrays
@@ -143,7 +143,7 @@ def listing(run_dir: str | Path) -> list[tuple[int, Path]]:
 def train_key_data(seed: int) -> list[int]:
     import jax
 
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     return np.asarray(jax.random.key_data(evolve.run_keys(seed).train)).tolist()
 
@@ -165,7 +165,7 @@ def save(
     history: the best-so-far records so far, (generation, genome (G,), fitness E).
     Returns the checkpoint's path.
     """
-    from quadstep.core import config
+    from quadstep import config
 
     arrays = flatten_state(state)
     generation = int(arrays["state.generation"])
@@ -240,7 +240,7 @@ def _as_today(saved: dict) -> dict:
     """A checkpoint's config dict with the fields added since filled in (the values its run
     was made with: ``config.from_saved_dict``), as ``config.to_dict`` writes one today; the
     dict as it is where it does not read as a config (the diff then names what differs)."""
-    from quadstep.core import config
+    from quadstep import config
     from quadstep.errors import ConfigError
 
     try:
@@ -251,7 +251,7 @@ def _as_today(saved: dict) -> dict:
 
 def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
     """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
-    from quadstep.core import config
+    from quadstep import config
 
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}; this reads {FORMAT}")

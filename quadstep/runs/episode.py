@@ -22,11 +22,10 @@ import numpy as np
 from quadstep.errors import RunError
 
 if TYPE_CHECKING:
-    from quadstep.core.analysis import Analyser
-    from quadstep.core.rollout import Start, Summary, Trajectory
+    from quadstep.model.rollout import Start, Trajectory
+    from quadstep.model.rules import Summary
     from quadstep.runs.run import Run
 
-ENGINES = ("mjx", "native")
 START_SETS = ("heldout", "training")
 
 
@@ -38,7 +37,7 @@ class Episode:
       run: the run whose genome walked.  genome: (G,) float32, the genome.
       engine: "mjx" or "native".  starts, start: which start ("heldout" or
         "training", and its index).
-      summary: ``rollout.Summary`` of numpy scalars ((4,) for foot_on_step).
+      summary: ``rules.Summary`` of numpy scalars ((4,) for foot_on_step).
       trajectory: ``rollout.Trajectory`` of numpy arrays with leading axis T steps.
       dt: seconds per step.  compute_s: wall-clock seconds the episode took to compute
         (compiling included).
@@ -63,21 +62,21 @@ class Episode:
         """The world the episode walked: the run's, or its drawn terrain's own compiled world."""
         if self.terrain is None:
             return self.run.world
-        from quadstep.core import terrain
-        from quadstep.core import world as world_mod
+        from quadstep.model import terrain
+        from quadstep.model import world as world_mod
 
         return world_mod.load(terrain.alone(self.run.cfg.world, self.terrain))
 
     @property
     def success(self) -> bool:
         """Crossed the step and reached the goal without falling (``success.episode_success``)."""
-        from quadstep.core import success
+        from quadstep.model import success
 
         return bool(success.episode_success(self.summary))
 
     def figures(self) -> dict[str, Any]:
         """What the evaluate command prints, as a dict (episode.json); times in s, distances in m."""
-        from quadstep.core import success
+        from quadstep.model import success
 
         s, dt, t, world = self.summary, self.dt, self.trajectory, self.world
         to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
@@ -172,7 +171,7 @@ class Episode:
 def starts_of(run: Run, which: str = "heldout") -> Start:
     """The seed's starts: its held-out ones (``success.heldout_starts``), or the
     ``rollout.n_starts`` of the generation that scored the champion ("training")."""
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     if which not in ("heldout", "training"):
         raise RunError(f"starts={which!r}: choose one of {', '.join(START_SETS)}")
@@ -188,22 +187,21 @@ def run_episode(
     engine: str = "mjx",
     seconds: float | None = None,
     genome: str | Path | np.ndarray | None = None,
-    analyser: Analyser | None = None,
 ) -> Episode:
     """Run a genome for one episode from start ``start`` of ``starts`` on ``engine``.
 
     genome: the run's champion (best.npz) by default, or a genome file (.npz with
     "genome", or .npy), or an array (G,).  seconds: episode length (default the run's
-    rollout.episode_seconds).  On MJX the jitted analysis rollout is the one training's
-    final evaluation used (same config), so the persistent compilation cache usually has
-    it; ``analyser``: another compiled ``Analyser`` of the same config to use instead.
+    rollout.episode_seconds).  The run's recording engine is used (``Run.engine``): on MJX
+    its compiled rollout is the one training's final evaluation used (same config), so the
+    persistent compilation cache usually has it.
     """
     import jax
 
-    from quadstep.core import analysis
+    from quadstep import engines
 
-    if engine not in ENGINES:
-        raise RunError(f"engine={engine!r}: choose one of {', '.join(ENGINES)}")
+    if engine not in engines.NAMES:
+        raise RunError(f"engine={engine!r}: choose one of {', '.join(engines.NAMES)}")
     g, source = run.genome_of(genome)
     if seconds is not None:
         if not seconds > 0:
@@ -217,13 +215,7 @@ def run_episode(
         raise RunError(f"start={start}: the run has {n} {starts} starts; choose 0..{n - 1}")
     one = jax.tree.map(lambda x: x[start : start + 1], all_starts)
     t0 = time.perf_counter()
-    if engine == "mjx":
-        an = analyser or (run.analyser() if seconds is None else analysis.Analyser(run.world, run.cfg))
-        ev = an.evaluate(g, one)
-    else:
-        from quadstep.core import native
-
-        ev = native.evaluate(run.world, run.cfg, g, one, record=True)
+    ev = run.engine(engine).evaluate(g, one)
     took = time.perf_counter() - t0
     first = lambda x: np.asarray(x)[0]  # noqa: E731
     drawn = None if one.terrain is None else jax.tree.map(first, one.terrain)

@@ -16,13 +16,14 @@ from typing import TYPE_CHECKING, Any
 from quadstep.runs import rundir, until_success
 
 if TYPE_CHECKING:
-    from quadstep.core.analysis import Analyser, Evaluation
-    from quadstep.core.config import Config
-    from quadstep.core.evolve import EvolveState
+    from quadstep.config import Config
+    from quadstep.engines.base import Evaluation
+    from quadstep.engines.mjx import MJXEngine
+    from quadstep.evolve.generation import EvolveState
 
 
 def choose_champion(
-    an: Analyser, cfg: Config, seed: int, state: EvolveState, history: rundir.History = ()
+    an: MJXEngine, cfg: Config, seed: int, state: EvolveState, history: rundir.History = ()
 ) -> dict[str, Any]:
     """The genome best.npz holds: of the best-so-far genome, every earlier genome that
     raised the best so far (``history``: (generation, genome, fitness) entries, as
@@ -45,7 +46,8 @@ def choose_champion(
     import jax.numpy as jnp
     import numpy as np
 
-    from quadstep.core import evolve, rollout
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import rollout
 
     genomes, fits, gens = evolve.champion_candidates(state, cfg.ga.champion_candidates)
     means = set(np.flatnonzero(np.isnan(fits)).tolist())
@@ -96,14 +98,14 @@ def choose_champion(
     }
 
 
-def _confirmation(an: Analyser, cfg: Config, seed: int, genomes: Any, ok: Any) -> Any:
+def _confirmation(an: MJXEngine, cfg: Config, seed: int, genomes: Any, ok: Any) -> Any:
     """(C,) success from the ``ga.confirm_starts`` confirmation starts of each candidate
     whose validation success ``ok`` (C,) reached ``ga.stop_rate`` (NaN for the rest, and
     for all without confirmation starts): the choice prefers one that passes both, as the
     stop at success does (``quadstep.runs.until_success``)."""
     import numpy as np
 
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     conf = np.full(len(genomes), np.nan)
     passed = np.flatnonzero(until_success.reached(cfg, ok)) if cfg.ga.confirm_starts else []
@@ -123,7 +125,7 @@ def _figures(best: rundir.Best) -> dict[str, Any]:
 
 
 def final_evaluation(
-    an: Analyser,
+    an: MJXEngine,
     seed: int,
     best: rundir.Best,
     out: Path,
@@ -141,15 +143,18 @@ def final_evaluation(
     import jax.numpy as jnp
     import numpy as np
 
-    from quadstep.core import evolve, rollout
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import rollout
 
     world, cfg = an.world, an.cfg
     starts = evolve.run_starts(world, cfg, seed, "training", best.generation)
     if engine == "native":
-        from quadstep.core import native_rollout
-
-        k = cfg.rollout.n_starts
-        own_fitness = native_rollout.make(world, cfg, 1, k).run(best.genome[None], starts).fitness[0]
+        own_fitness = (
+            engines.make(world, cfg, 1, cfg.rollout.n_starts, name="native")
+            .evaluate(best.genome, starts)
+            .summary.fitness
+        )
     else:
         own_fitness = an.evaluate(best.genome, starts).summary.fitness
     re_fit = float(rollout.aggregate(cfg, jnp.asarray(own_fitness)[None])[0])
@@ -215,7 +220,7 @@ def heldout_figures(held: Evaluation, rate: float) -> dict[str, Any]:
     }
 
 
-def _plots(an: Analyser, held: Evaluation, pick: int, metrics: Sequence[dict], out: Path) -> None:
+def _plots(an: MJXEngine, held: Evaluation, pick: int, metrics: Sequence[dict], out: Path) -> None:
     """fitness.png, fitness_spread.png, path.png (every held-out start), joint2.png (start ``pick``)."""
     from quadstep.viz import plots
 
@@ -227,7 +232,7 @@ def _plots(an: Analyser, held: Evaluation, pick: int, metrics: Sequence[dict], o
     plots.joint2_angles(t.qpos_joints[pick], t.active[pick], out / "joint2.png", world.cfg.timestep)
 
 
-def best_video(an: Analyser, evaluation: Evaluation, i: int, path: Path) -> dict[str, Any]:
+def best_video(an: MJXEngine, evaluation: Evaluation, i: int, path: Path) -> dict[str, Any]:
     """Film episode i of an Evaluation to path; what was written, or why not (never raises
     for a missing OpenGL context: a finished run is not lost to its video)."""
     import time

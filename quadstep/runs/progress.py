@@ -270,7 +270,7 @@ def config_text(cfg: Any, default: Any = None, width: int = 100) -> str:
     import dataclasses
     import json
 
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     default = default or config_mod.default_config()
     lines = ["config (* differs from the default):"]

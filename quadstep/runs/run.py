@@ -21,9 +21,9 @@ from quadstep.errors import RunError
 from quadstep.runs import rundir
 
 if TYPE_CHECKING:
-    from quadstep.core.analysis import Analyser, Evaluation
-    from quadstep.core.config import Config
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.engines.base import Engine, Evaluation
+    from quadstep.model.world import World
     from quadstep.runs.episode import Episode
     from quadstep.studies.reproduction import Judgement
 
@@ -51,7 +51,7 @@ class Run:
     @cached_property
     def world(self) -> World:
         """The compiled MuJoCo world of the run's config."""
-        from quadstep.core import world as world_mod
+        from quadstep.model import world as world_mod
 
         return world_mod.load(self.cfg.world)
 
@@ -90,15 +90,20 @@ class Run:
         return rundir.read_history(self.dir)
 
     @cached_property
-    def _analyser(self) -> Analyser:
-        from quadstep.core import analysis
+    def _engines(self) -> dict[str, Engine]:
+        return {}
 
-        return analysis.Analyser(self.world, self.cfg)
+    def engine(self, name: str = "mjx") -> Engine:
+        """The engine ``name`` ("mjx" or "native") recording one genome of this run's config
+        from up to as many starts as any of its start sets has (built once per Run; MJX's
+        compiles at the first episode, or loads from the compilation cache)."""
+        from quadstep import engines
 
-    def analyser(self) -> Analyser:
-        """The jitted MJX analysis rollouts of this run's config (built once per Run; they
-        compile at the first episode, or load from the compilation cache)."""
-        return self._analyser
+        if name not in engines.NAMES:
+            raise RunError(f"engine={name!r}: choose one of {', '.join(engines.NAMES)}")
+        if name not in self._engines:
+            self._engines[name] = engines.make(self.world, self.cfg, name=name, record=True)
+        return self._engines[name]
 
     def with_config(self, cfg: Config) -> Run:
         """The same run directory seen with another config (e.g. a longer episode)."""
@@ -126,17 +131,11 @@ class Run:
         """The champion (or ``genome``) from every held-out start of the seed
         (``success.heldout_starts``, a key training never used), recorded: an ``Evaluation``
         with summary fields (n,), trajectory fields (n, T, ...) and ``success`` (n,)."""
-        from quadstep.runs.episode import ENGINES, starts_of
+        from quadstep.runs.episode import starts_of
 
+        eng = self.engine(engine)
         g, _ = self.genome_of(genome)
-        starts = starts_of(self, "heldout")
-        if engine == "mjx":
-            return self.analyser().evaluate(g, starts)
-        if engine == "native":
-            from quadstep.core import native
-
-            return native.evaluate(self.world, self.cfg, g, starts, record=True)
-        raise RunError(f"engine={engine!r}: choose one of {', '.join(ENGINES)}")
+        return eng.evaluate(g, starts_of(self, "heldout"))
 
     def judge(self, native: bool = True) -> Judgement:
         """Judge the finished run as the paper's reproduction does (``studies.reproduction.judge``):
@@ -177,8 +176,8 @@ def load(run_dir: str | Path, overrides: Iterable[str] = ()) -> Run:
     Raises RunError if the directory holds no run, ConfigError or WorldError if its
     config (with the overrides) cannot make a world.
     """
-    from quadstep.core import config as config_mod
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep.model import world as world_mod
 
     saved = rundir.open_run(run_dir, overrides)
     config_mod.validate(saved.cfg)

@@ -14,7 +14,7 @@ A run directory holds (``FILES``; ``describe`` prints it):
   tensorboard/      TensorBoard scalars, with ``--tensorboard``
   eval-*/           episodes written by ``python -m quadstep.evaluate``
 
-Every file is written atomically (``quadstep.runs.atomic``).  Nothing here
+Every file is written atomically (``quadstep.atomic``).  Nothing here
 imports jax at import time.
 """
 
@@ -28,7 +28,6 @@ import io
 import json
 import math
 import os
-import platform
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,9 +35,10 @@ from typing import IO, Any
 
 import numpy as np
 
-from quadstep import __version__
+from quadstep import atomic
+from quadstep import versions as versions_mod
 from quadstep.errors import RunError
-from quadstep.runs import atomic, checkpoint
+from quadstep.runs import checkpoint
 
 CONFIG = "config.json"
 RUN = "run.json"
@@ -115,18 +115,8 @@ WALL_FIELDS = ("wall_s", "env_steps_per_s", "elapsed_s")
 
 
 def versions() -> dict[str, str]:
-    """The versions of quadstep, Python and the packages a run's numbers depend on."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"quadstep": __version__, "python": platform.python_version()}
-    # mujoco-core provides ``import mujoco`` where the mujoco distribution is not installed;
-    # numpy is recorded, not checked on resume (checkpoint.VERSION_KEYS: the one list)
-    for pkg in (*(k for k in checkpoint.VERSION_KEYS if k != "quadstep"), "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "absent"
-    return out
+    """``quadstep.versions.versions()``: what run.json records."""
+    return dict(versions_mod.versions())
 
 
 # ----------------------------------------------------------------------------- creating one
@@ -148,7 +138,7 @@ def _ours(path: Path) -> bool:
         return False
     if path.name == RUN:
         return isinstance(d, dict) and isinstance(d.get("seed"), int)
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     sections = {f.name for f in dataclasses.fields(config_mod.Config)}
     return (
@@ -289,7 +279,7 @@ class SavedRun:
 def open_run(run_dir: str | Path, overrides: Iterable[str] = ()) -> SavedRun:
     """The config (config.json, with 'section.field=value' ``overrides`` on top) and seed of
     the run in run_dir.  RunError if it holds no run, ConfigError for a bad config."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     d = Path(run_dir)
     if not d.is_dir():

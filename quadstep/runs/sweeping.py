@@ -3,7 +3,7 @@
 ``sweep(cfgs, seeds, outs)`` makes the R run directories that R calls of
 ``training.train(cfg_r, seed_r, out_r)`` would make, each with its own keys, strategy
 state, metrics.csv, history, checkpoints, champion and summary, but with one compiled
-block for all of them (``quadstep.core.sweep``): one call runs every run's next
+block for all of them (``quadstep.evolve.sweep``): one call runs every run's next
 generations, and the host then does, run by run, what ``train``'s loop does after a
 block (its rows, its until_success check, its checkpoint).  It is made of ``train``'s
 own steps (``training._setup``, ``_plan``, ``_begin``, ``_Loop``, ``_finish``), so a run
@@ -35,7 +35,7 @@ from quadstep.errors import ConfigError, Interrupted, RunError
 from quadstep.runs import checkpoint, progress, rundir, training, until_success
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
     from quadstep.runs.run import Run
 
 
@@ -73,7 +73,7 @@ def sweep(
 
     Args:
       cfgs: one config for every run, or R configs that differ only in
-        ``quadstep.core.sweep.VMAPPED`` values (and those only with a ga.strategy of ``evolve.GAS``).
+        ``quadstep.evolve.sweep.VMAPPED`` values (and those only with a ga.strategy of ``evolve.GAS``).
       seeds: R seeds.
       outs: R run directories, or one directory that gets ``seed<S>`` (``run<i>-seed<S>``
         where seeds repeat) inside it.
@@ -124,9 +124,9 @@ def sweep(
 
 def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
     """The R (config, seed, out) of a sweep, checked: ConfigError or RunError, nothing written."""
-    from quadstep.core import config as config_mod
-    from quadstep.core import evolve
-    from quadstep.core import sweep as core_sweep
+    from quadstep import config as config_mod
+    from quadstep.evolve import generation as evolve
+    from quadstep.evolve import sweep as core_sweep
 
     seeds = list(seeds)
     if not seeds:
@@ -166,7 +166,7 @@ def _check_memory(setups: list) -> None:
     """RunError if the sweep's batch would not fit (``training._check_memory``): MJX runs the
     R x P x K episodes as one batch; the native engine runs each run's P x K in turn, which
     each run's own setup has checked."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     s, r = setups[0], len(setups)
     if r == 1 or s.evolver.engine == "native":
@@ -227,9 +227,9 @@ def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) ->
 
 
 def _analyser(s):
-    from quadstep.core import analysis
+    from quadstep import engines
 
-    return analysis.Analyser(s.world, s.cfg)
+    return engines.make(s.world, s.cfg, name="mjx", record=True)
 
 
 class _Batch:
@@ -240,7 +240,7 @@ class _Batch:
         import jax
         import numpy as np
 
-        from quadstep.core import sweep as core_sweep
+        from quadstep.evolve import sweep as core_sweep
 
         t0 = time.perf_counter()
         self.runs, self.mx = runs, mx
@@ -263,7 +263,7 @@ class _Batch:
         return jax.device_get(m)
 
     def unstack(self, b: int) -> Any:
-        from quadstep.core import sweep as core_sweep
+        from quadstep.evolve import sweep as core_sweep
 
         return core_sweep.unstack(self.state, b)
 

@@ -34,7 +34,7 @@ from quadstep.errors import Interrupted, QuadstepError, RunError
 from quadstep.runs import checkpoint, progress, rundir, until_success
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
     from quadstep.runs.run import Run
 
 
@@ -181,9 +181,10 @@ class _Setup:
 
 
 def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started: float) -> _Setup:
-    from quadstep.core import config as config_mod
-    from quadstep.core import evolve, rollout
-    from quadstep.core import world as world_mod
+    from quadstep import config as config_mod
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import world as world_mod
 
     config_mod.validate(cfg)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= C.SEED_MAX:
@@ -193,7 +194,7 @@ def _setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started
     if keep < 1:
         raise RunError(f"keep_checkpoints={keep}: must be >= 1")
     world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
-    engine = rollout.resolve_engine(cfg.rollout.engine)
+    engine = engines.resolve(cfg.rollout.engine)
     batch, replicated = evolve.shardings(engine, n_devices)
     n_dev = 1 if batch is None else batch.mesh.size
     episodes = cfg.ga.population * cfg.rollout.n_starts
@@ -284,7 +285,7 @@ def _plan(s: _Setup, resume: bool, overwrite: bool, argv: list[str], log: progre
 def _plan_here(s: _Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> _Start:
     import jax
 
-    from quadstep.core import rollout
+    from quadstep.model import rollout
 
     if resume:
         return _resume(s, fresh, argv, log)
@@ -309,7 +310,7 @@ def _shared_start(s: _Setup, fresh, resume: bool, overwrite: bool, argv: list[st
     and the others take its verdict and its state; they never read or write ``out``."""
     from jax.experimental import multihost_utils
 
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     layout = distributed.layout()
     start, error = None, None
@@ -358,7 +359,7 @@ def _begin(s: _Setup, start: _Start, held: contextlib.ExitStack) -> None:
 
 
 def _resume(s: _Setup, fresh, argv: list[str], log: progress.Reporter) -> _Start:
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     saved = rundir.open_run(s.out)
     # rollout.engine is compared as resolved, below: "auto" and the engine it stands for agree
@@ -461,7 +462,7 @@ def _initial(s: _Setup, start: _Start) -> tuple[Any, Any]:
     """(the mjx.Model or None, the state to start from), placed on the devices."""
     import jax
 
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
 
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
     if distributed.process_count() > 1:  # process 0's state, as every process received it
@@ -517,7 +518,7 @@ def _evolve(s: _Setup, start: _Start, mx, state, block, log: progress.Reporter) 
 
 def _compile(s: _Setup, mx, state, total, start: _Start, log: progress.Reporter):
     """The compiled block of generations (the persistent cache has it after a first run)."""
-    from quadstep.core import rollout
+    from quadstep.model import rollout
 
     cfg = s.cfg
     t0 = time.perf_counter()
@@ -544,7 +545,7 @@ class _Loop:
 
     def __init__(self, s: _Setup, metrics: list[dict], history: rundir.History, last_ckpt: int,
                  writes: bool = True):  # fmt: skip
-        from quadstep.core import rollout
+        from quadstep.model import rollout
 
         self.s, self.metrics, self.history, self.last_ckpt = s, metrics, history, last_ckpt
         self.writes = writes  # False on a multi-process run's processes other than 0
@@ -607,16 +608,16 @@ class _Loop:
 def _finish(s: _Setup, meta: dict, state, metrics: list[dict], history: rundir.History, run_s: float,
             resume: bool, plots: bool, video: bool, log: progress.Reporter, an=None) -> None:  # fmt: skip
     """Choose the champion, judge it on held-out starts, write best.npz, summary.json, run.json.
-    an: the ``analysis.Analyser`` to judge with (default: one built here; a sweep shares one)."""
+    an: the MJX recording engine to judge with (default: one built here; a sweep shares one)."""
     import numpy as np
 
-    from quadstep.core import analysis
+    from quadstep import engines
     from quadstep.runs import judge
 
     cfg, out = s.cfg, s.out
     meta.setdefault("compile_s", 0.0)
     meta.setdefault("check_s", 0.0)
-    an = analysis.Analyser(s.world, cfg) if an is None else an
+    an = engines.make(s.world, cfg, name="mjx", record=True) if an is None else an
     log(
         f"choosing the champion: the best-so-far genomes and the last generation's best "
         f"{cfg.ga.champion_candidates}, from {cfg.ga.champion_starts} validation starts"

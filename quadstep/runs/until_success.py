@@ -10,11 +10,11 @@ from at least ``ga.stop_rate`` of them in both engines and then again from the
 held-out starts, is unchanged: a run that stopped is judged as any other.
 
 Why each stage:
-- Native MuJoCo first (``native_rollout.NativeRollout``, every core, no compilation),
-  then, for a candidate that passes there, MJX (``analysis.Analyser``, compiled on first
-  use: the judgement's engine and shapes): a gait evolved on one engine can be tuned to
-  its last bits (the study's first stop succeeded from 91 % of the held-out starts
-  natively and 72 % in MJX).
+- Native MuJoCo first (``engines.native``, every core, no compilation), then, for a
+  candidate that passes there, MJX (``engines.mjx.MJXEngine``, compiled on first use: the
+  judgement's engine and shapes): a gait evolved on one engine can be tuned to its last
+  bits (the study's first stop succeeded from 91 % of the held-out starts natively and
+  72 % in MJX).
 - The confirmation starts: the best of nine candidates, checked every block, on one set
   of 32 starts, is a winner's curse (seed 4 of the study passed 29 of 32 validation
   starts and 25 of 32 held-out ones); a second set, looked at only for the candidate that
@@ -26,14 +26,8 @@ Why each stage:
 - The first validation starts (``ga.check_first_starts``, 8 by default): a candidate
   that has failed more of them than ``ga.stop_rate`` allows of all the validation starts
   cannot pass, and is not run from the rest.  The starts and the bar are those of all
-  starts at once, and so are the rates, bit for bit, with the controller in MuJoCo's
-  threads (``rollout.native_controller``, ``native_threads``: each episode's arithmetic is
-  its own).  With the NumPy controller they differ in the last bits: NumPy's matmul over a
-  batch's K starts rounds by K, so an episode run in a batch of 8 starts can end otherwise
-  than in one of 32 (98.6 % of the episodes agreed on a late candidate set), and a run's
-  stop can move by a check.
-  Each stage's batch has its starts' shape whatever the other candidates are, so a
-  genome's rate still depends only on the genome.
+  starts at once, and so are the rates, bit for bit: a native episode's arithmetic is its
+  own, whatever batch it runs in.
 
 A candidate's rate is the lowest of those it was run to (a stage is run only if the ones
 before it passed); one left after the first validation starts shows its rate from them,
@@ -46,13 +40,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+import jax
 import numpy as np
 
-from quadstep.core import evolve, success
+from quadstep import engines
+from quadstep.evolve import generation as evolve
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.model.world import World
 
 
 class SuccessCheck:
@@ -68,8 +64,6 @@ class SuccessCheck:
     """
 
     def __init__(self, world: World, cfg: Config, seed: int):
-        from quadstep.core import native_rollout
-
         if cfg.ga.champion_starts < 1:
             raise ValueError("ga.until_success needs validation starts: set ga.champion_starts >= 1")
         self.world, self.cfg = world, cfg
@@ -84,10 +78,10 @@ class SuccessCheck:
         self.need = next((c for c in range(k + 1) if reached(cfg, c / k)), k + 1)
         self.head = _take(self.starts, slice(0, self.first))  # the first stage's starts
         self.tail = _take(self.starts, slice(self.first, k))  # the rest (none unstaged)
-        self.engine = native_rollout.make(world, cfg, self.n, self.first)
+        self.engine = engines.make(world, cfg, self.n, self.first, name="native")
         self.rest_engines: dict[int, Any] = {}  # native, m x the other starts, built by m
         self.confirm_engine = None  # native, 1 x ga.confirm_starts, built on first use
-        self.analyser = None  # MJX, built when a candidate first passes natively
+        self.mjx = None  # MJX, built when a candidate first passes natively
         self.seen: dict[bytes, float] = {}
 
     def __call__(self, state: evolve.EvolveState) -> float:
@@ -104,7 +98,7 @@ class SuccessCheck:
         ``self.first`` of them, then from the rest for those that can still pass."""
         k, first = self.cfg.ga.champion_starts, self.first
         batch = np.stack(new + [new[0]] * (self.n - len(new)))  # the batch's shape is fixed
-        ok = success.episode_success(self.engine.run(batch, self.head))[: len(new)]  # (m, first)
+        ok = self.engine.run(batch, self.head).success[: len(new)]  # (m, first)
         rates = ok.mean(axis=1)
         if first == k:
             return rates
@@ -115,11 +109,9 @@ class SuccessCheck:
         if alive.size:
             m = alive.size
             if m not in self.rest_engines:
-                from quadstep.core import native_rollout
-
-                self.rest_engines[m] = native_rollout.make(self.world, self.cfg, m, k - first)
+                self.rest_engines[m] = engines.make(self.world, self.cfg, m, k - first, name="native")
             rest = self.rest_engines[m].run(batch[alive], self.tail)
-            rates[alive] = (wins[alive] + success.episode_success(rest).sum(axis=1)) / k
+            rates[alive] = (wins[alive] + rest.success.sum(axis=1)) / k
         return rates
 
     def _later_stages(self, genome: np.ndarray, rate: float) -> float:
@@ -137,18 +129,16 @@ class SuccessCheck:
         return rate
 
     def _mjx(self, genome: np.ndarray, starts: Any) -> float:
-        from quadstep.core import analysis
-
-        if self.analyser is None:
-            self.analyser = analysis.Analyser(self.world, self.cfg)
-        return float(self.analyser.evaluate(genome, starts).success.mean())
+        if self.mjx is None:
+            self.mjx = engines.make(self.world, self.cfg, name="mjx", record=True)
+        return float(self.mjx.evaluate(genome, starts).success.mean())
 
     def _native_confirmation(self, genome: np.ndarray) -> float:
-        from quadstep.core import native_rollout
-
         if self.confirm_engine is None:
-            self.confirm_engine = native_rollout.make(self.world, self.cfg, 1, self.cfg.ga.confirm_starts)
-        return float(success.episode_success(self.confirm_engine.run(genome[None], self.confirmation)).mean())
+            self.confirm_engine = engines.make(
+                self.world, self.cfg, 1, self.cfg.ga.confirm_starts, name="native"
+            )
+        return float(self.confirm_engine.evaluate(genome, self.confirmation).success.mean())
 
 
 def reached(cfg: Config, rate: Any) -> Any:
@@ -159,8 +149,6 @@ def reached(cfg: Config, rate: Any) -> Any:
 
 def _take(starts: Any, index: slice) -> Any:
     """The starts ``index`` of a ``rollout.Start`` (every leaf's leading axis is its starts)."""
-    import jax
-
     return jax.tree.map(lambda a: np.asarray(a)[index], starts)
 
 

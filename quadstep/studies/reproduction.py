@@ -37,15 +37,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+from quadstep import atomic
 from quadstep import constants as C
 from quadstep.errors import QuadstepError, RunError
-from quadstep.runs import atomic, rundir
+from quadstep.runs import rundir
 
 if TYPE_CHECKING:
-    from quadstep.core.analysis import Analyser, Evaluation
-    from quadstep.core.config import Config
-    from quadstep.core.rollout import Start
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.engines.base import Engine, Evaluation
+    from quadstep.model.rollout import Start
+    from quadstep.model.world import World
     from quadstep.runs.run import Run
 
 WALL = "wall.json"
@@ -106,7 +107,7 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
     checkpoint) past cfg's ga.generations, files that are not a run, or an unreadable
     config.json or run.json; and, even with ``force``, when it is not a directory.
     """
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
     from quadstep.runs import checkpoint
 
     d = Path(run_dir)
@@ -287,10 +288,10 @@ def judge(run: Run, native: bool = True) -> Judgement:
     ``native``, in native MuJoCo); find its first successful generation and its climbing order."""
     import numpy as np
 
-    from quadstep.core import evolve, success
+    from quadstep.evolve import generation as evolve
     from quadstep.viz import plots
 
-    an = run.analyser()
+    an = run.engine("mjx")
     starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
     held = an.evaluate(run.best_genome, starts)
     ok = held.success
@@ -303,10 +304,7 @@ def judge(run: Run, native: bool = True) -> Judgement:
         "success_native": None,
     }
     if native:
-        from quadstep.core import native as native_mod
-
-        nat = native_mod.evaluate(run.world, run.cfg, run.best_genome, starts)
-        row["success_native"] = float(success.episode_success(nat.summary).mean())
+        row["success_native"] = float(run.engine("native").evaluate(run.best_genome, starts).success.mean())
     row["first_success_generation"] = first_success_generation(run, an, starts)
     orders = [o for o, good in zip(held.climb_orders(), ok, strict=True) if good]
     row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)
@@ -323,7 +321,7 @@ def judge(run: Run, native: bool = True) -> Judgement:
     return Judgement(row, held)
 
 
-def first_success_generation(run: Run, an: Analyser, starts: Start) -> int | None:
+def first_success_generation(run: Run, an: Engine, starts: Start) -> int | None:
     """The first generation whose best-so-far genome succeeds from the held-out starts.
 
     Walks best_history.npz (every genome that raised the best-so-far fitness) in order;
@@ -450,7 +448,7 @@ def reproduce(
     run (``plan_seed``).  ``sweep``: train the seeds as one compiled program (``sweep_seeds``),
     the same runs, bit for bit, with the native engine.  With ``table_only`` nothing is trained and a finished run of
     another seed is refused before any is judged.  RunError if no seed has a finished run."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
     from quadstep.runs.run import load
 
     out = Path(out)

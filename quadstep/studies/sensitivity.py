@@ -1,13 +1,10 @@
 """How sure is a verdict: a champion's success from a start set when only the last bits change.
 
-An episode of 1,500 steps is a chaotic function of its inputs.  The two native code
-paths (``core.native``: the controller in JAX, one jitted call per step; and
-``core.native_rollout``: the same equations in NumPy) run the same float64 physics and a
-float32 controller that differs only in rounding: their first controls differ by one or
-two float32 ulps (about 6e-8), their states by 1e-8 m after the first step, and on a
-marginal gait some episodes then end differently after a thousand steps.  So a success
-count from K starts has a spread that no choice of starts removes; a bar such as 28 of
-32 is only as sharp as that spread.
+An episode of 1,500 steps is a chaotic function of its inputs: a change in the last bits
+of a genome's weights moves its first controls by about a float32 ulp (6e-8), its states
+by 1e-8 m after the first step, and on a marginal gait some episodes then end differently
+after a thousand steps.  So a success count from K starts has a spread that no choice of
+starts removes; a bar such as 28 of 32 is only as sharp as that spread.
 
 ``spread`` measures it: R replicates of one genome, replicate 0 as it is and each other
 with every weight moved by ``ulps`` units in the last place of its float32 value (one by
@@ -15,7 +12,7 @@ default: the smallest change there is, far below anything the GA selects on: its
 mutation step is 0.05), in a random direction, every replicate from the same starts in
 the native training engine.  The starts on which the replicates disagree are the
 chaotic ones; the range of the success counts is the verdict's floor.  ``paths`` gives
-one genome's per-start success in each code path (and MJX's float32 physics, if asked).
+one genome's per-start success in each engine.
 
     python experiments/sensitivity.py runs/strategies_875/elitist/seed*   # (see --help)
 """
@@ -30,9 +27,9 @@ import numpy as np
 if TYPE_CHECKING:
     import jax
 
-    from quadstep.core.config import Config
-    from quadstep.core.rollout import Start
-    from quadstep.core.world import World
+    from quadstep.config import Config
+    from quadstep.model.rollout import Start
+    from quadstep.model.world import World
 
 
 class Spread(NamedTuple):
@@ -60,12 +57,11 @@ def spread(
 ) -> Spread:
     """Per-start success of ``replicates`` copies of ``genome`` (n_genes,), all but the
     first with every weight moved by ``ulps`` float32 units in the last place, up or down
-    at random (from ``key``), from ``starts`` (K starts) in the native engine
-    (``native_rollout.NativeRollout``: one batch of R x K episodes, each as it would run
-    alone)."""
+    at random (from ``key``), from ``starts`` (K starts) in the native engine (one batch of
+    R x K episodes, each as it would run alone)."""
     import jax
 
-    from quadstep.core import native_rollout, success
+    from quadstep import engines
 
     check(replicates, ulps)
     g = np.asarray(genome, np.float32)
@@ -75,9 +71,9 @@ def spread(
     # np.spacing: the float32 gap from each weight to the next one away from zero
     genomes = np.concatenate([g[None], g[None] + (sign * ulps * np.spacing(g)).astype(np.float32)])
     k = int(np.shape(starts.qpos)[0])
-    summary = native_rollout.NativeRollout(world, cfg, replicates, k).run(genomes, starts)
-    ok = success.episode_success(summary)
-    return Spread(ok, ok.sum(axis=1), (ok != ok[:1]).any(axis=0), np.asarray(summary.fitness))
+    ev = engines.make(world, cfg, replicates, k, name="native").run(genomes, starts)
+    ok = ev.success
+    return Spread(ok, ok.sum(axis=1), (ok != ok[:1]).any(axis=0), np.asarray(ev.summary.fitness))
 
 
 def check(replicates: int, ulps: int) -> None:
@@ -91,22 +87,18 @@ def check(replicates: int, ulps: int) -> None:
 def paths(
     world: World, cfg: Config, genome: np.ndarray, starts: Start, mjx: bool = False
 ) -> dict[str, np.ndarray]:
-    """One genome's per-start success (K,) bool in each code path: "numpy" (the native
-    training engine, the stop's check), "jax" (``core.native``: the native judgement of the
-    studies and of the reproduction) and, with ``mjx``, "mjx" (the held-out judgement)."""
-    from quadstep.core import native, native_rollout, success
+    """One genome's per-start success (K,) bool in each engine: "native" (the training
+    engine, the stop's check and the native judgement) and, with ``mjx``, "mjx" (the
+    held-out judgement)."""
+    from quadstep import engines
 
     g = np.asarray(genome, np.float32)
     k = int(np.shape(starts.qpos)[0])
-    one = native_rollout.NativeRollout(world, cfg, 1, k).run(g[None], starts)
-    out = {
-        "numpy": success.episode_success(one)[0],
-        "jax": success.episode_success(native.evaluate(world, cfg, g, starts).summary),
-    }
+    out = {"native": engines.make(world, cfg, 1, k, name="native").evaluate(g, starts).success}
     if mjx:
-        from quadstep.core import analysis
-
-        out["mjx"] = np.asarray(analysis.Analyser(world, cfg, n=k).evaluate(g, starts).success)
+        out["mjx"] = np.asarray(
+            engines.make(world, cfg, 1, k, name="mjx", record=True).evaluate(g, starts).success
+        )
     return out
 
 
@@ -117,7 +109,7 @@ def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", rep
     by there (``success.rate`` for the held-out starts, ``ga.stop_rate`` for the others).
     JSON-able.  ValueError (before anything runs) for a run without a champion or without
     that start set, or bad replicates / ulps."""
-    from quadstep.core import evolve
+    from quadstep.evolve import generation as evolve
     from quadstep.runs.run import load
 
     check(replicates, ulps)
@@ -138,7 +130,7 @@ def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", rep
         "starts": which,
         "n": n,
         "paths": {name: int(ok.sum()) for name, ok in by_path.items()},
-        "paths_disagree": int((by_path["numpy"] != by_path["jax"]).sum()),
+        "paths_disagree": int((by_path["native"] != by_path["mjx"]).sum()) if "mjx" in by_path else 0,
         "replicates": [int(c) for c in s.counts],
         "ulps": ulps,
         "chaotic_starts": int(s.chaotic.sum()),
@@ -149,14 +141,14 @@ def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", rep
 def table(rows: list[dict[str, Any]]) -> str:
     """A markdown table of ``run_figures`` rows."""
     mjx = any("mjx" in r["paths"] for r in rows)
-    head = ["seed", "starts", "bar", "NumPy path", "JAX path", *(["MJX"] if mjx else []),
-            "paths disagree", "replicates: min / median / max (R)", "chaotic starts"]  # fmt: skip
+    head = ["seed", "starts", "bar", "native", *(["MJX", "engines disagree"] if mjx else []),
+            "replicates: min / median / max (R)", "chaotic starts"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         c, p, n = np.array(r["replicates"]), r["paths"], r["n"]
-        cells = [str(r["seed"]), r["starts"], f"{r['bar']}/{n}", f"{p['numpy']}/{n}", f"{p['jax']}/{n}"]
-        cells += [f"{p.get('mjx', '-')}/{n}"] if mjx else []
-        cells += [str(r["paths_disagree"]), f"{c.min()} / {np.median(c):g} / {c.max()} ({len(c)})"]
+        cells = [str(r["seed"]), r["starts"], f"{r['bar']}/{n}", f"{p['native']}/{n}"]
+        cells += [f"{p.get('mjx', '-')}/{n}", str(r["paths_disagree"])] if mjx else []
+        cells += [f"{c.min()} / {np.median(c):g} / {c.max()} ({len(c)})"]
         cells.append(str(r["chaotic_starts"]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
 
 SETS = ("validation", "confirmation", "heldout")
 ENGINES = ("native", "mjx")
@@ -52,22 +52,23 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
     """
     import jax
 
-    from quadstep.core import analysis, evolve, native_rollout, rollout, success
-    from quadstep.core import world as world_mod
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import world as world_mod
     from quadstep.runs import judge
 
     t0 = time.perf_counter()
     world = world_mod.load(cfg.world)
-    engine = rollout.resolve_engine(cfg.rollout.engine)
+    engine = engines.resolve(cfg.rollout.engine)
     batch, replicated = evolve.shardings(engine)
     ev = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated, engine=engine)
     state, mx, total = ev.init(), ev.model(), np.int32(cfg.ga.generations)
     block = ev.block.lower(mx, state, total).compile()
     n = 1 + cfg.ga.champion_candidates
     starts = {s: evolve.run_starts(world, cfg, seed, s) for s in SETS}
-    val_batch = native_rollout.NativeRollout(world, cfg, n, cfg.ga.champion_starts)
-    singles = {s: native_rollout.NativeRollout(world, cfg, 1, int(starts[s].qpos.shape[0])) for s in SETS}
-    an = analysis.Analyser(world, cfg)
+    val_batch = engines.make(world, cfg, n, cfg.ga.champion_starts, name="native")
+    singles = {s: engines.make(world, cfg, 1, int(starts[s].qpos.shape[0]), name="native") for s in SETS}
+    an = engines.make(world, cfg, name="mjx", record=True)
     out: dict[str, Any] = {"seed": seed, "setup_s": time.perf_counter() - t0, "blocks": []}
     seen: set[bytes] = set()
     history: list[tuple[int, np.ndarray, float]] = []
@@ -88,9 +89,7 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
         if new:
             t = time.perf_counter()
             pick = [genomes[i] for i in new]
-            rates = success.episode_success(
-                val_batch.run(np.stack(pick + [pick[0]] * (n - len(pick))), starts["validation"])
-            ).mean(axis=1)
+            rates = val_batch.run(np.stack(pick), starts["validation"]).success.mean(axis=1)
             row["native_validation_s"] = time.perf_counter() - t
             for i, r in zip(new, rates, strict=False):
                 c = {"key": genomes[i].tobytes().hex()[:16], "generation_found": int(gens[i])}
@@ -110,9 +109,7 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
     out["final"] = {
         "chosen_from": choice["chosen_from"],
         "heldout": {
-            "native": float(
-                success.episode_success(singles["heldout"].run(g[None], starts["heldout"])).mean()
-            ),
+            "native": float(singles["heldout"].evaluate(g, starts["heldout"]).success.mean()),
             "mjx": float(an.evaluate(g, starts["heldout"]).success.mean()),
         },
     }
@@ -120,16 +117,12 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
 
 
 def _all_stages(c: dict, genome: np.ndarray, starts: dict, singles: dict, an: Any) -> None:
-    from quadstep.core import success
-
     for s in SETS:
         c["rates"].setdefault(s, {})
         c["stage_s"][s] = {}
         if s != "validation":
             t = time.perf_counter()
-            c["rates"][s]["native"] = float(
-                success.episode_success(singles[s].run(genome[None], starts[s])).mean()
-            )
+            c["rates"][s]["native"] = float(singles[s].evaluate(genome, starts[s]).success.mean())
             c["stage_s"][s]["native"] = time.perf_counter() - t
         t = time.perf_counter()
         c["rates"][s]["mjx"] = float(an.evaluate(genome, starts[s]).success.mean())

@@ -41,7 +41,7 @@ from quadstep.errors import RunError
 from quadstep.runs import rundir
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
 
 BUDGET = 180 * 64 * 4 * 1500
 """Env-steps a run may take: the default config's (180 generations, 64 x 4 episodes of 1,500
@@ -51,12 +51,12 @@ P128 = {"ga.population": 128}
 """The population of every arm measured before the default became 64 genomes (18 December
 2026): pinned, so that each arm stays the setting its records ran (``<arm>/config.json``)."""
 
-MEASURED_BEFORE = {"rollout.native_controller": "numpy", "ga.check_first_starts": 0}
-"""What every arm but ``default`` was measured with before the native engine's controller
-moved into MuJoCo's threads and the check became staged (18 December 2026): the NumPy
-controller and every validation start at once.  Each arm but ``default`` keeps them
-(``arm_config``; an arm's own updates come after, as check_first_8's), so that re-running
-an arm reproduces its records, and population_64 is today's default as it was measured."""
+MEASURED_BEFORE = {"ga.check_first_starts": 0}
+"""What every arm but ``default`` was measured with before the check became staged: every
+validation start at once.  Each arm but ``default`` keeps it (``arm_config``; an arm's own
+updates come after, as check_first_8's).  (Those arms' records were also made with the
+native engine's controller in NumPy, which no longer exists: a re-run of one is its setting
+on today's native engine.)"""
 
 OUTCOME = "outcome.json"
 
@@ -219,8 +219,8 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
     generations as ``budget`` env-steps buy at its population x starts x steps; every arm
     but the default with the engine settings it was measured with (``MEASURED_BEFORE``)."""
-    from quadstep.core import config as config_mod
-    from quadstep.core import rollout
+    from quadstep import config as config_mod
+    from quadstep.model import rollout
 
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
@@ -233,7 +233,7 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
 
 def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
     """Train (or keep) one run of the study and return its outcome (``outcome``)."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     run_dir = Path(run_dir)
     cfg_file = run_dir.parent / "config.json"
@@ -268,15 +268,12 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
 def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
     """A finished run's figures: held-out success (MJX from summary.json, native MuJoCo
     re-run here), the stop, the time to success (module docstring), best fitness."""
-    from quadstep.core import evolve, rollout, success
-    from quadstep.core import native as native_mod
+    from quadstep.model import rollout
     from quadstep.runs.run import load
 
     run = load(run_dir)
     s = rundir.read_summary(run_dir)
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
-    nat = native_mod.evaluate(run.world, run.cfg, run.best_genome, starts)
-    native_rate = float(success.episode_success(nat.summary).mean())
+    native_rate = float(run.heldout("native").success.mean())
     ok = bool(s["heldout"]["succeeded"])
     stop = s.get("until_success", {})
     t = stop.get("time_to_success_s") if stop.get("stopped") else run.metrics[-1]["elapsed_s"]

@@ -33,7 +33,7 @@ import numpy as np
 from quadstep.errors import RunError
 
 if TYPE_CHECKING:
-    from quadstep.core.config import Config
+    from quadstep.config import Config
     from quadstep.runs.run import Run
 
 STAIRS = {"world.terrain": "stairs", "world.stairs": 3, "world.goal_x": 1.6}
@@ -89,7 +89,7 @@ def case(name: str) -> Case:
 
 def case_config(c: Case) -> Config:
     """The case's config: the default with its updates and the stop at success."""
-    from quadstep.core import config as config_mod
+    from quadstep import config as config_mod
 
     cfg = config_mod.default_config().replace({**c.updates, "ga.until_success": True})
     config_mod.validate(cfg)
@@ -108,7 +108,8 @@ def train(cases: list[Case], seeds: list[int], out: Path, log=print) -> None:
 def drawn_starts(run: Run, ratios: np.ndarray, face_x: float | None = None):
     """The run's held-out starts, every one on each step height of ``ratios`` (H,) at
     ``face_x`` (default: the run's world.step_x): a ``rollout.Start`` of H x n episodes."""
-    from quadstep.core import evolve, rollout, terrain
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import rollout, terrain
 
     base = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
     n, h = int(base.qpos.shape[0]), len(ratios)
@@ -125,27 +126,19 @@ class Judge:
     every run of one world kind and network (built once: the batch and the compiled code)."""
 
     def __init__(self, cfg: Config, n: int):
-        import jax
-
-        from quadstep import _mjx
-        from quadstep.core import native, rollout
-        from quadstep.core import world as world_mod
+        from quadstep import engines
+        from quadstep.model import world as world_mod
 
         self.world = world_mod.load(cfg.world)
         self.cfg, self.n = cfg, n
-        self.mx = _mjx.put_model(self.world.model)
-        self._mjx = jax.jit(
-            jax.vmap(rollout.make_rollout(self.world, cfg, record=True), in_axes=(None, None, 0))
-        )
-        self._native = native.Native(self.world, cfg, n)
+        drawn = cfg.replace({"rollout.random_terrain": True})  # every episode on its own terrain
+        self._mjx = engines.make(self.world, drawn, 1, n, name="mjx", record=True)
+        self._native = engines.make(self.world, drawn, 1, n, name="native")
 
     def run(self, genome: np.ndarray, starts) -> dict[str, Any]:
         """{"mjx": (summary, trajectory), "native": summary} of numpy arrays (n, ...)."""
-        import jax
-
-        s, t = jax.tree.map(np.asarray, self._mjx(self.mx, np.asarray(genome, np.float32), starts))
-        nat, _ = self._native.run(np.tile(np.asarray(genome, np.float32), (self.n, 1)), starts)
-        return {"mjx": (s, t), "native": nat}
+        m = self._mjx.evaluate(genome, starts)
+        return {"mjx": (m.summary, m.trajectory), "native": self._native.evaluate(genome, starts).summary}
 
 
 def limits(world, summary, traj, ok: np.ndarray) -> dict[str, float | None]:
@@ -187,7 +180,8 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
     for a generalist also on held-out drawn terrains inside and outside its range."""
     import jax
 
-    from quadstep.core import evolve, success
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import success
 
     n = run.cfg.success.heldout_starts
     starts = drawn_starts(run, np.array(HEIGHTS))
@@ -360,14 +354,14 @@ def plot_profile(run: Run, path: Path, n: int = 8) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
+    import jax
     import matplotlib.pyplot as plt
 
-    from quadstep.core import evolve, terrain
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import terrain
 
-    an = run.analyser()
+    an = run.engine("mjx")
     starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
-    import jax
-
     ev = an.evaluate(run.best_genome, jax.tree.map(lambda a: a[:n], starts))
     t = ev.trajectory
     xs = np.linspace(-0.3, run.cfg.world.goal_x + 0.4, 600)
@@ -408,8 +402,9 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
     successful held-out start (the world compiled with that step)."""
     import dataclasses
 
-    from quadstep.core import analysis, evolve, success
-    from quadstep.core import world as world_mod
+    from quadstep import engines
+    from quadstep.evolve import generation as evolve
+    from quadstep.model import world as world_mod
     from quadstep.runs.run import load
     from quadstep.viz import video
 
@@ -417,8 +412,8 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
     cfg = run.cfg.replace({"world.step_height_ratio": height, "rollout.random_terrain": False})
     w = world_mod.load(cfg.world)
     starts = evolve.run_starts(w, cfg, run.seed, "heldout")
-    ev = analysis.Analyser(w, cfg).evaluate(run.best_genome, starts)
-    ok = np.nonzero(success.episode_success(ev.summary))[0]
+    ev = engines.make(w, cfg, name="mjx", record=True).evaluate(run.best_genome, starts)
+    ok = np.nonzero(ev.success)[0]
     i = int(ok[0]) if len(ok) else 0
     vcfg = dataclasses.replace(cfg.video, width=480, height=270)
     t = ev.trajectory

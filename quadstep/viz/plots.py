@@ -22,7 +22,7 @@ from quadstep import constants as C  # noqa: E402
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from quadstep.core.world import World
+    from quadstep.model.world import World
 
 COLORS = {"FL": "tab:blue", "FR": "tab:orange", "HL": "tab:green", "HR": "tab:red"}
 
@@ -148,7 +148,7 @@ def amplitude_ratio(qpos_joints: np.ndarray, active: np.ndarray | None = None) -
 def _save(fig, path) -> Path:
     """Write the figure as a PNG atomically (a full disk leaves the old file, never a part of
     a new one) and close it."""
-    from quadstep.runs import atomic
+    from quadstep import atomic
 
     path = Path(path)
     try:

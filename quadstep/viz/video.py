@@ -35,7 +35,7 @@ import numpy as np
 from quadstep.errors import VideoError
 
 if TYPE_CHECKING:
-    from quadstep.core.world import World
+    from quadstep.model.world import World
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ def _caption(img: np.ndarray, text: str, font) -> np.ndarray:
 def captions_for(world: World, qpos: np.ndarray, timestep: float, summary: Any = None) -> list[str]:
     """One caption per step: time, torso-goal distance, and the outcome once known.
 
-    ``summary``: a per-episode ``rollout.Summary`` (numpy scalars), or None.
+    ``summary``: a per-episode ``rules.Summary`` (numpy scalars), or None.
     """
     pos = np.asarray(qpos)[:, :2]
     dist = np.linalg.norm(pos - np.asarray(world.goal[:2]), axis=1)
@@ -320,7 +320,7 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{path}: write .mp4 or .gif")
-    from quadstep.runs import atomic
+    from quadstep import atomic
 
     tmp = atomic.temporary(path, keep_suffix=True)  # ffmpeg picks the container by the suffix
     try:
@@ -402,7 +402,7 @@ def episode_video(
       timestep: seconds per step (default: the model's).
       active: (T,) the steps while the episode ran; the video stops
         ``tail_seconds`` after the last (None: film every step).
-      summary: the episode's ``rollout.Summary`` (numpy scalars), for captions.
+      summary: the episode's ``rules.Summary`` (numpy scalars), for captions.
     """
     cfg = cfg or VideoConfig()
     timestep = timestep or float(world.model.opt.timestep)
