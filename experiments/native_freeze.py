@@ -37,6 +37,7 @@ def populations(run_dir: Path):
     import numpy as np
 
     from quadstep.evolve import generation as evolve
+    from quadstep.model import rollout
     from quadstep.runs import checkpoint
     from quadstep.runs.run import load
 
@@ -48,8 +49,12 @@ def populations(run_dir: Path):
     ev = evolve.Evolver(run.world, run.cfg, seed=run.seed, engine="native")
     early = np.asarray(jax.device_get(ev.init().strategy.population), np.float32)  # generation 0's
     return run, [
-        (f"generation {gen - 1}", late, evolve.run_starts(run.world, run.cfg, run.seed, "training", gen - 1)),
-        ("generation 0", early, evolve.run_starts(run.world, run.cfg, run.seed, "training", 0)),
+        (
+            f"generation {gen - 1}",
+            late,
+            rollout.run_starts(run.world, run.cfg, run.seed, "training", gen - 1),
+        ),
+        ("generation 0", early, rollout.run_starts(run.world, run.cfg, run.seed, "training", 0)),
     ]
 
 

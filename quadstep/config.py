@@ -19,6 +19,7 @@ import difflib
 import hashlib
 import json
 import math
+import textwrap
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -456,3 +457,22 @@ def diff(a: dict[str, Any], b: dict[str, Any], ignore: tuple[str, ...] = ()) -> 
             show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
             diffs.append(f"{k}: {show(va)} != {show(vb)}")
     return diffs
+
+
+def describe(cfg: Any, default: Any = None, width: int = 100) -> str:
+    """The resolved config, one line per section; fields that differ from ``default`` get a *."""
+    default = default or default_config()
+    lines = ["config (* differs from the default):"]
+    for sec in dataclasses.fields(cfg):
+        ours, theirs = getattr(cfg, sec.name), getattr(default, sec.name)
+        parts = []
+        for f in dataclasses.fields(ours):
+            v = getattr(ours, f.name)
+            mark = "*" if v != getattr(theirs, f.name) else ""
+            parts.append(f"{mark}{f.name}={json.dumps(v)}")
+        lines.append(
+            textwrap.fill(
+                " ".join(parts), width=width, initial_indent=f"  {sec.name}: ", subsequent_indent=" " * 6
+            )
+        )
+    return "\n".join(lines)

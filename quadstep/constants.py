@@ -59,3 +59,8 @@ SEED_MAX = 2**32 - 1
 """The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without jax's x64
 mode), so seed 2**32 would be seed 0 again and -1 would be 2**32 - 1, and it raises
 OverflowError beyond 64 bits."""
+
+ENGINES = ("mjx", "native")
+"""The engines that run episodes (``quadstep.engines``); ``rollout.engine`` also takes "auto"."""
+EPISODE_STARTS = ("heldout", "training")
+"""The start sets one recorded episode (``quadstep.Episode``) is drawn from."""

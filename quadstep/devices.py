@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from quadstep import atomic, distributed
 from quadstep.errors import DeviceError
 
 
@@ -105,13 +106,11 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
     path = default_cache_dir() if path is None else str(path)
     if not path:
         return
-    from quadstep import distributed
 
     if distributed.process_count() > 1:  # not jax.process_count(): it would start the backend
         # a multi-process run compiles afresh: with executables loaded from the cache (even
         # each process's own) the first collective hung (jax 0.12, gloo, native engine)
         return
-    from quadstep import atomic
 
     try:
         Path(path).mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from quadstep.errors import DeviceError, RunError
+from quadstep.errors import DeviceError, QuadstepError, RunError
 
 HEARTBEAT_S = 1.0
 """Seconds between a process's heartbeats."""
@@ -308,8 +308,6 @@ def failed(error: BaseException) -> None:
     An error from outside quadstep (a collective that lost its peer raises one at once) first
     waits out the heartbeat timeout: if a peer is lost, the watchdog ends this process with
     that as its one error line, instead of a stack trace of its symptom."""
-    from quadstep.errors import QuadstepError
-
     w = _state.get("watchdog")
     if w is None:
         return

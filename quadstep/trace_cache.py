@@ -35,6 +35,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
+import mujoco
+import numpy as np
+
+from quadstep import atomic
 from quadstep import versions as versions_mod
 
 SUBDIR = "traced"
@@ -57,8 +62,6 @@ def cached_jit(
     saved: XLA can round a few float32 results differently for an exported program than
     for the same function jitted directly, so the results never depend on the cache.
     """
-    import jax
-
     loaded: dict[Any, tuple[Any, Any]] = {}
 
     def call(*args: Any) -> Any:
@@ -77,9 +80,6 @@ def cached_jit(
 
 def model_digest(model: Any) -> str:
     """sha256 of a compiled ``mujoco.MjModel`` (its binary form): every field MJX reads."""
-    import mujoco
-    import numpy as np
-
     buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
     mujoco.mj_saveModel(model, None, buf)
     return hashlib.sha256(buf.tobytes()).hexdigest()
@@ -89,8 +89,6 @@ def model_digest(model: Any) -> str:
 def environment() -> str:
     """The digest of quadstep's source and of the versions and settings a trace (or a
     generated kernel) depends on."""
-    import jax
-
     h = hashlib.sha256()
     package = Path(__file__).resolve().parent
     for f in sorted(package.rglob("*.py")):
@@ -113,8 +111,6 @@ def _load_or_trace(
 ) -> tuple[Any, Any]:
     """(jitted call of the flat leaves, the output's tree structure): the entry at path
     when it is readable, else traced now and saved there (path None: not saved)."""
-    import jax
-
     entry = None if path is None else _load(path)
     if entry is None:
         entry = _trace(fn, in_tree, leaves)
@@ -130,8 +126,6 @@ def _load_or_trace(
 def _load(path: Path) -> tuple[Any, Any] | None:
     """(jax.export.Exported, output tree structure) saved at path; None when it is absent,
     truncated, or written by another version (then it is traced again and replaced)."""
-    import jax
-
     try:
         exp_bytes, out_tree = pickle.loads(path.read_bytes())
         return jax.export.deserialize(bytearray(exp_bytes)), out_tree
@@ -142,8 +136,6 @@ def _load(path: Path) -> tuple[Any, Any] | None:
 def _flat(fn: Callable[..., Any], in_tree: Any) -> tuple[Callable[..., list[Any]], list[Any]]:
     """fn as a function of flat leaves returning flat leaves, and a one-item list that
     holds the output's tree structure once it has been traced."""
-    import jax
-
     out_tree: list[Any] = [None]
 
     def flat(*xs: Any) -> list[Any]:
@@ -156,8 +148,6 @@ def _flat(fn: Callable[..., Any], in_tree: Any) -> tuple[Callable[..., list[Any]
 def _trace(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any] | None:
     """(jax.export.Exported, output tree structure) of fn at these leaves' shapes; None
     when jax.export refuses the program."""
-    import jax
-
     flat, out_tree = _flat(fn, in_tree)
     try:
         exported = jax.export.export(jax.jit(flat))(*leaves)
@@ -168,8 +158,6 @@ def _trace(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any
 
 def _jit_unexported(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> tuple[Any, Any]:
     """(jax.jit of fn over flat leaves, output tree structure), traced once for the latter."""
-    import jax
-
     flat, out_tree = _flat(fn, in_tree)
     run = jax.jit(flat)
     run.trace(*leaves)
@@ -179,8 +167,6 @@ def _jit_unexported(fn: Callable[..., Any], in_tree: Any, leaves: list[Any]) -> 
 def _save(path: Path, exported: Any, out_tree: Any) -> None:
     """Best effort: a cache that cannot be written (or an entry that cannot be serialised)
     only costs the next process the trace."""
-    from quadstep import atomic
-
     try:
         data = pickle.dumps((bytes(exported.serialize()), out_tree))
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -223,7 +223,7 @@ def test_both_engines_swing_every_foot_and_stay_together_over_the_course(course)
 def _batch(world, cfg, p, k, seed=0, std=None):
     a = cfg.ann if std is None else config.replace(cfg, {"ann.init_std": std}).ann
     genomes = np.asarray(ann.sample(a, jax.random.key(seed), p))
-    starts = jax.tree.map(np.asarray, evolve.run_starts(world, cfg, seed, "training", 0))
+    starts = jax.tree.map(np.asarray, rollout.run_starts(world, cfg, seed, "training", 0))
     return genomes, jax.tree.map(lambda x: x[:k], starts)
 
 
@@ -413,7 +413,7 @@ def _oracle(world, cfg, genome, starts):
         step, contact = jax.jit(nk._native_step(spec)), jax.jit(nk._contact(spec))
     m = world_mod.load(world.cfg).model
     steps, k = rollout.n_steps(cfg), int(np.shape(starts.qpos)[0])
-    at_feet, at_contact = nk._leaf_offset(lay, "feet"), nk._leaf_offset(lay, "contact")
+    at_feet, at_contact = nk.leaf_offset(lay, "feet"), nk.leaf_offset(lay, "contact")
     cpgs = cpg.CPGState(np.asarray(starts.cpg.x, np.float64), np.asarray(starts.cpg.v, np.float64))
     rows = nk.initial_rows(spec, cpgs, np.repeat(np.asarray(genome, np.float64)[None], k, axis=0), steps)
     qpos_rec = np.zeros((k, steps, m.nq))
@@ -461,7 +461,7 @@ def test_a_stored_champion_arrives_in_every_engine():
     genome = np.load(CHAMPION / "best.npz")["genome"]
     seed = int(np.load(CHAMPION / "best.npz")["seed"])
     world = world_mod.load(cfg.world)
-    starts = jax.tree.map(lambda a: np.asarray(a)[:4], evolve.run_starts(world, cfg, seed, "heldout"))
+    starts = jax.tree.map(lambda a: np.asarray(a)[:4], rollout.run_starts(world, cfg, seed, "heldout"))
     nat = engines.make(world, cfg, 1, 4, name="native", record=True).evaluate(genome, starts)
     mj = engines.make(world, cfg, 1, 4, name="mjx", record=True).evaluate(genome, starts)
     oracle, qpos = _oracle(world, cfg, genome, starts)

@@ -68,12 +68,11 @@ def test_training_starts_give_back_the_training_fitness(tiny_run):
     """The champion's training fitness is its starts' aggregate (the worst, by default), re-run
     alone by the engine that trained it: exactly (a native episode does not depend on its batch)."""
     from quadstep import engines
-    from quadstep.evolve import generation as evolve
 
     run = qs.load(tiny_run[0])
     assert run.meta["engine"] == "native"  # rollout.engine="auto" on a CPU
     k = run.cfg.rollout.n_starts
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, "training", run.best.generation)
+    starts = rollout.run_starts(run.world, run.cfg, run.seed, "training", run.best.generation)
     per_start = (
         engines.make(run.world, run.cfg, 1, k, name="native")
         .run(run.best_genome[None], starts)

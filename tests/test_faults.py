@@ -24,8 +24,7 @@ import pytest
 from conftest import TINY_SETS
 
 from quadstep._mjx import mjx
-from quadstep.evolve import generation as evolve
-from quadstep.model import ann
+from quadstep.model import ann, rollout
 from quadstep.runs import checkpoint, rundir
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,7 +58,7 @@ def test_an_unstable_episode_stops_at_the_blow_up_and_scores_the_worst(
     """Per episode (analysis path, same compiled rollout): finite records, frozen from the
     step the physics blew up, fitness 0 (every stable episode scores > 0)."""
     genome = ann.prior_mean(tiny_cfg.ann)
-    starts = evolve.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
+    starts = rollout.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
     calm = tiny_mjx.evaluate(genome, starts)
     assert not calm.summary.unstable.any() and (calm.summary.fitness > 0).all()
 
@@ -195,10 +194,10 @@ def test_signals_in_the_loop_are_deferred_and_a_second_one_aborts():
     """What Ctrl-C does between blocks: noted, not raised; a second one raises at once;
     the handlers are restored afterwards.  SIGTERM is treated alike (exit 143)."""
     from quadstep.errors import Interrupted
-    from quadstep.runs import training
+    from quadstep.runs import lifecycle
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with training.deferred_signals() as caught:
+    with lifecycle.deferred_signals() as caught:
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(0.05)  # Python runs the handler between bytecodes
         assert caught == [signal.SIGTERM]

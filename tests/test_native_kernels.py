@@ -97,7 +97,7 @@ def test_the_step_kernel_is_its_source_on_every_branch(variants, tiny_world, var
     row = nk.initial_rows(spec, cpg.CPGState(x, np.zeros_like(x)), genomes, T, drawn)[0]
     ref = row.copy()
     lay = spec.row
-    at_feet = nk._leaf_offset(lay, "feet")
+    at_feet = nk.leaf_offset(lay, "feet")
     for i in range(T):
         up = 0.2 if i >= plan.get("fall", T) else 1.0
         sd, site, qpos, qvel = _inputs(tiny_world, spec, i, up, blown=i == plan.get("blow", -1))
@@ -166,7 +166,7 @@ def test_the_contact_kernel_is_its_source(variants, contact_source, tiny_world, 
     x = np.zeros((1, cpg.N_CPG, 2))
     drawn = terrain.TerrainParams(np.array([0.4]), np.array([0.55])) if variant == "drawn" else None
     row = nk.initial_rows(spec, cpg.CPGState(x, x), np.zeros((1, cfg.ann.n_genes)), T, drawn)[0]
-    at = nk._leaf_offset(spec.row, "contact")
+    at = nk.leaf_offset(spec.row, "contact")
     top = float(spec.model.step_top(None if drawn is None else terrain.TerrainParams(0.4, 0.55)))
     feet = [int(g) for g in tiny_world.foot_geoms]
     floor = int(tiny_world.ids(mujoco.mjtObj.mjOBJ_GEOM, [C.FLOOR_GEOM])[0])

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from quadstep import constants as C
+from quadstep.model import rollout
 from quadstep.viz import plots
 
 
@@ -62,11 +63,10 @@ def test_pitch_is_nose_up_positive():
 @pytest.fixture(scope="module")
 def prior_episode(tiny_mjx, tiny_cfg):
     """The prior genome (a crawl from generation 0) from held-out start 0, on MJX."""
-    from quadstep.evolve import generation as evolve
     from quadstep.model import ann
 
     ev = tiny_mjx.evaluate(
-        ann.prior_mean(tiny_cfg.ann), evolve.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
+        ann.prior_mean(tiny_cfg.ann), rollout.run_starts(tiny_mjx.world, tiny_mjx.cfg, 0, "heldout")
     )
     return ev.summary, ev.trajectory
 

@@ -123,9 +123,9 @@ def test_without_the_extra_tensorboard_says_how_to_install_it(monkeypatch):
         progress.Reporter("lines", tensorboard="tb")
 
 
-def test_config_text_marks_what_differs_from_the_defaults():
+def test_config_describe_marks_what_differs_from_the_defaults():
     cfg = config.override(config.default_config(), ["ga.population=8", "video.width=320"])
-    text = progress.config_text(cfg)
+    text = config.describe(cfg)
     assert "*population=8" in text and "*width=320" in text
     assert text.count("*") == 3  # the two changed fields, and the header's legend
     assert "generations=" in text and "*generations" not in text

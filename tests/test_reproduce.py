@@ -184,25 +184,26 @@ def test_every_seed_is_planned_before_any_is_trained(tiny_run, tmp_path):
 
 def test_a_train_made_seed_without_wall_json_is_extended_and_timed_from_run_json(tiny_run, tmp_path):
     from quadstep import config
+    from quadstep.runs import judgement
     from quadstep.studies import reproduction as reproduce
 
     d = _seed_dir(tiny_run, tmp_path)  # made by python -m quadstep.train: no wall.json
-    assert not (d / reproduce.WALL).exists()
+    assert not (d / judgement.WALL).exists()
     cfg = config.load(d / "config.json")
     assert reproduce.plan_seed(config.replace(cfg, {"ga.generations": 6}), 3, d) == "extend"
     meta = json.loads((d / "run.json").read_text())
     assert meta["run_s"] > 0
-    assert reproduce.recorded_wall(d) == pytest.approx(meta["compile_s"] + meta["run_s"])
-    (d / reproduce.WALL).write_text('{"wall_s": 123.4}')
-    assert reproduce.recorded_wall(d) == 123.4
-    (d / reproduce.WALL).write_text("{")  # torn: fall back to run.json
-    assert reproduce.recorded_wall(d) == pytest.approx(meta["compile_s"] + meta["run_s"])
+    assert judgement.recorded_wall(d) == pytest.approx(meta["compile_s"] + meta["run_s"])
+    (d / judgement.WALL).write_text('{"wall_s": 123.4}')
+    assert judgement.recorded_wall(d) == 123.4
+    (d / judgement.WALL).write_text("{")  # torn: fall back to run.json
+    assert judgement.recorded_wall(d) == pytest.approx(meta["compile_s"] + meta["run_s"])
     d = _seed_dir(tiny_run, tmp_path, "never-finished", finished=False)
     meta = json.loads((d / "run.json").read_text())
     for k in ("compile_s", "run_s"):
         meta.pop(k)
     (d / "run.json").write_text(json.dumps(meta))
-    assert reproduce.recorded_wall(d) == 0.0
+    assert judgement.recorded_wall(d) == 0.0
 
 
 def test_a_killed_seed_is_resumed_not_retrained(tiny_run, cache_dir, tmp_path):

@@ -11,7 +11,6 @@ import pytest
 from quadstep import config, engines
 from quadstep import constants as C
 from quadstep.errors import ConfigError
-from quadstep.evolve import generation as evolve
 from quadstep.model import ann, controller, rollout, rules, success, terrain
 from quadstep.model import world as world_mod
 
@@ -124,11 +123,13 @@ def test_the_papers_world_draws_no_terrain_and_drawing_keeps_the_starts():
 
 
 def test_terrain_keys_never_meet_training_keys():
-    keys = evolve.run_keys(0)
+    keys = rollout.run_keys(0)
     named = {"init": keys.init, "train": keys.train, "heldout": keys.heldout, "validation": keys.validation}
     named["confirmation"] = jax.random.fold_in(keys.validation, 1)
     for g in range(200):
-        named.update(zip((f"ask{g}", f"starts{g}", f"tell{g}"), evolve.generation_keys(keys, g), strict=True))
+        named.update(
+            zip((f"ask{g}", f"starts{g}", f"tell{g}"), rollout.generation_keys(keys, g), strict=True)
+        )
     start_sets = [
         n for n in named if n.startswith("starts") or n in ("heldout", "validation", "confirmation")
     ]
@@ -138,8 +139,8 @@ def test_terrain_keys_never_meet_training_keys():
     assert len(data) == len(named)
     cfg = _cfg({"rollout.random_terrain": True})
     w = world_mod.load(cfg.world)
-    held = evolve.run_starts(w, cfg, 0, "heldout").terrain
-    train = [evolve.run_starts(w, cfg, 0, "training", g).terrain for g in range(50)]
+    held = rollout.run_starts(w, cfg, 0, "heldout").terrain
+    train = [rollout.run_starts(w, cfg, 0, "training", g).terrain for g in range(50)]
     seen = {float(v) for t in train for v in np.asarray(t.ratio)}
     assert not seen & {float(v) for v in np.asarray(held.ratio)}
 
@@ -245,7 +246,7 @@ def test_a_drawn_terrain_in_mjx_is_that_terrain(tiny_run, tiny_mjx):
     r = generalist.cfg.rollout
     for name, (lo, hi) in (("inside", (r.height_min, r.height_max)), ("outside", study.OUTSIDE)):
         cfg = generalist.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
-        held = evolve.run_starts(run.world, cfg, run.seed, "heldout")
+        held = rollout.run_starts(run.world, cfg, run.seed, "heldout")
         alone = judge.run(run.best_genome, study._padded(held, judge.n))
         assert judged[name]["range"][:2] == [lo, hi]
         assert judged[name]["mjx"] == success.episode_success(alone["mjx"][0])[:n].mean()

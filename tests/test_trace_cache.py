@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadstep import trace_cache
+from quadstep.model import rollout
 
 
 def _counted():
@@ -97,11 +98,10 @@ def test_a_new_mjx_recording_loads_the_traced_rollout_and_matches(
     """The MJX recording's entry (written by tiny_mjx's first call) serves a new MJX engine
     of the same settings without tracing, with the same episodes bit for bit."""
     from quadstep import engines
-    from quadstep.evolve import generation as evolve
     from quadstep.model import ann
 
     starts = jax.tree.map(
-        lambda x: x[: tiny_mjx.starts], evolve.run_starts(tiny_world, tiny_cfg, 0, "validation")
+        lambda x: x[: tiny_mjx.starts], rollout.run_starts(tiny_world, tiny_cfg, 0, "validation")
     )
     genome = np.asarray(ann.sample(tiny_cfg.ann, jax.random.key(3), 1)[0])
     ref = tiny_mjx.evaluate(genome, starts)

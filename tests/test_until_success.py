@@ -17,6 +17,7 @@ from conftest import run_cli
 
 from quadstep import config
 from quadstep.errors import ConfigError
+from quadstep.model import rollout
 from quadstep.runs import rundir, until_success
 
 EASY = [
@@ -234,15 +235,14 @@ def test_a_saved_config_without_the_field_ran_every_generation(tmp_path):
 def test_the_confirmation_starts_are_their_own(tiny_world, tiny_cfg):
     """The confirmation starts are drawn from their own key: not the validation starts, not
     the held-out ones, and the same for the same seed (a resumed run checks what it did)."""
-    from quadstep.evolve import generation as evolve
 
     cfg = tiny_cfg.replace(**{"ga.champion_starts": 4, "ga.confirm_starts": 4, "success.heldout_starts": 4})
-    sets = {w: np.asarray(evolve.run_starts(tiny_world, cfg, 5, w).qpos) for w in ("validation", "heldout")}
-    conf = np.asarray(evolve.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
+    sets = {w: np.asarray(rollout.run_starts(tiny_world, cfg, 5, w).qpos) for w in ("validation", "heldout")}
+    conf = np.asarray(rollout.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
     assert conf.shape == sets["validation"].shape
     assert all(not np.allclose(conf, q) for q in sets.values())
     np.testing.assert_array_equal(
-        conf, np.asarray(evolve.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
+        conf, np.asarray(rollout.run_starts(tiny_world, cfg, 5, "confirmation").qpos)
     )
 
 

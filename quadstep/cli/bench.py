@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from typing import TYPE_CHECKING
 
 from quadstep import devices
@@ -111,7 +112,7 @@ def resolve(args: argparse.Namespace) -> tuple[Config, list[int], list[float]]:
     Not ``_cli.resolve_config``: the elites are fitted to the population after
     --set (a small --population must not fail on the default elites), then validated.
     """
-    from quadstep import config as config_mod
+    from quadstep import config as config_mod  # here: jax loads after the devices are set
 
     cfg = config_mod.default_config()
     upd = {"ga.generations_per_call": 1}
@@ -139,7 +140,7 @@ def resolve(args: argparse.Namespace) -> tuple[Config, list[int], list[float]]:
 
 def bench_settings(args: argparse.Namespace) -> BenchSettings:
     """The arguments as ``perf.study.BenchSettings`` (--quick's 2 repeats unless --repeats is given)."""
-    from quadstep.perf.study import BenchSettings
+    from quadstep.perf.study import BenchSettings  # here: jax loads after the devices are set
 
     cfg, pops, secs = resolve(args)
     return BenchSettings(
@@ -159,14 +160,16 @@ def bench_settings(args: argparse.Namespace) -> BenchSettings:
 
 def tuning_settings(args: argparse.Namespace) -> TuningSettings:
     """The arguments as ``perf.tuning.TuningSettings``, the --genome file read."""
-    from quadstep.perf.tuning import TUNING, TuningSettings, load_genome
+    from quadstep.perf import tuning  # here: jax loads after the devices are set
 
     cfg, _, _ = resolve(args)
-    genome, source = load_genome(args.genome, cfg)
+    genome, source = tuning.load_genome(args.genome, cfg)
     pick = tuple(int(x) for x in _floats(args.tuning_settings, "--tuning-settings"))
-    if any(not 0 <= i < len(TUNING) for i in pick):
-        raise BenchError(f"--tuning-settings={args.tuning_settings}: indices go from 0 to {len(TUNING) - 1}")
-    return TuningSettings(
+    if any(not 0 <= i < len(tuning.TUNING) for i in pick):
+        raise BenchError(
+            f"--tuning-settings={args.tuning_settings}: indices go from 0 to {len(tuning.TUNING) - 1}"
+        )
+    return tuning.TuningSettings(
         cfg=cfg,
         genome=genome,
         genome_source=source,
@@ -183,11 +186,12 @@ def main(argv: list[str] | None = None) -> int:
     """Run the bench (or --tuning, or the hidden --compile-probe); 0, or 2 for bad input."""
     args = build_parser().parse_args(argv)
     if args.compile_probe:
-        from quadstep.perf.timing import compile_probe
+        t0 = time.perf_counter()  # the probe's clock: a fresh process's imports are in its figures
+        from quadstep.perf.timing import compile_probe  # here: jax loads once the devices are set
 
-        print(json.dumps(compile_probe(sys.stdin, args.cache_dir, args.devices or None, args.engine)))
+        print(json.dumps(compile_probe(sys.stdin, args.cache_dir, args.devices or None, args.engine, t0)))
         return 0
-    from quadstep.perf import report, study, tuning
+    from quadstep.perf import report, study, tuning  # here: jax loads after the devices are set
 
     try:
         res = tuning.tuning(tuning_settings(args)) if args.tuning else study.run(bench_settings(args))

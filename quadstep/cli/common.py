@@ -19,7 +19,9 @@ from collections.abc import Callable, Mapping
 from typing import Any, NoReturn
 
 from quadstep import constants as C
+from quadstep import devices
 from quadstep.errors import QuadstepError, cli_message, one_line
+from quadstep.runs import progress
 
 USAGE_EXIT = 2
 """Exit code of a command given bad input (argparse's own)."""
@@ -116,7 +118,7 @@ def resolve_config(args: argparse.Namespace, base: Any = None, flags: Mapping[st
     """The config of a command line: --config (or ``base``, or the defaults), then the
     command's own flags (``flags``: dotted key -> value, None for not given), then --set.
     Raises ConfigError."""
-    from quadstep import config as config_mod
+    from quadstep import config as config_mod  # here: jax loads after the devices are set
 
     cfg = config_mod.load(args.config) if getattr(args, "config", None) else base
     cfg = cfg if cfg is not None else config_mod.default_config()
@@ -128,8 +130,6 @@ def resolve_config(args: argparse.Namespace, base: Any = None, flags: Mapping[st
 
 def enable_cache(args: argparse.Namespace) -> None:
     """Turn on the compilation cache that --cache-dir names (``devices.enable_compilation_cache``)."""
-    from quadstep import devices
-
     devices.enable_compilation_cache(args.cache_dir)
 
 
@@ -262,8 +262,6 @@ def io_error(e: OSError, hint: str = "") -> int:
 
 def print_lines(lines: list[str]) -> None:
     """Print lines to stdout; a reader that stops early (``| head``) just gets fewer."""
-    from quadstep.runs import progress
-
     try:
         print("\n".join(lines), flush=True)
     except BrokenPipeError:

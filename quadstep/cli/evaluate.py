@@ -22,10 +22,10 @@ import sys
 import time
 from pathlib import Path
 
+from quadstep import atomic, devices
 from quadstep.cli import common as _cli
-from quadstep.engines.base import NAMES as ENGINES
+from quadstep.constants import ENGINES, EPISODE_STARTS
 from quadstep.errors import QuadstepError, RunError, VideoError
-from quadstep.runs.episode import START_SETS
 
 FLAGS = {"genome": "--genome", "start": "--start", "starts": "--starts", "engine": "--engine",
          "seconds": "--seconds", "out": "--out", "cache_dir": "--cache-dir"}  # fmt: skip
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=int, default=0, help="which start (index into --starts)")
     p.add_argument(
         "--starts",
-        choices=START_SETS,
+        choices=EPISODE_STARTS,
         default="heldout",
         help="the seed's held-out starts (never used in training), or the best generation's own",
     )
@@ -74,8 +74,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    from quadstep import atomic
-    from quadstep.runs import rundir
+    from quadstep.runs import rundir  # here: jax loads after the devices are set
     from quadstep.runs.run import load
 
     say = (lambda *_: None) if args.quiet else (lambda s: print(s, flush=True))
@@ -121,7 +120,5 @@ def run() -> None:
     """``python -m quadstep.evaluate``: the device count training ran with (before jax loads:
     the compilation cache then has the rollout training's final evaluation compiled), then
     exit with ``main``'s code."""
-    from quadstep import devices
-
     devices.configure_host_devices()
     _cli.exit_process(main())

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     devices.configure_host_devices()
-    from quadstep.studies import reproduction
+    from quadstep.studies import reproduction  # here: jax loads after the devices are set
 
     try:
         seeds = reproduction.parse_seeds(args.seeds)

@@ -20,6 +20,7 @@ from typing import Any
 from quadstep import devices
 from quadstep.cli import common as _cli
 from quadstep.errors import Interrupted, QuadstepError, RunError
+from quadstep.runs import progress
 
 FLAGS = {"outs": "--out", "seeds": "--seeds", "resume": "--resume", "overwrite": "--overwrite",
          "checkpoint_every": "--checkpoint-every", "cache_dir": "--cache-dir", "compact": "--compact"}  # fmt: skip
@@ -58,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _runs(args: argparse.Namespace) -> tuple[list[Any], list[int], list[Path]]:
     """(configs, seeds, run directories) of the command line: a run per --vary value and seed."""
-    from quadstep import config as config_mod
+    from quadstep import config as config_mod  # here: jax loads after the devices are set
     from quadstep.runs import rundir
     from quadstep.studies import reproduction
 
@@ -89,13 +90,14 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     started = _cli.process_start() if argv is None else time.time()
     args = build_parser().parse_args(argv)
-    from quadstep.runs import progress, sweeping
+    from quadstep import config as config_mod  # here: jax loads after the devices are set
+    from quadstep.runs import sweeping
 
     try:
         cfgs, seeds, outs = _runs(args)
         _cli.enable_cache(args)
         with progress.Reporter("quiet" if args.quiet else "lines") as report:
-            report(progress.config_text(cfgs[0]))
+            report(config_mod.describe(cfgs[0]))
             sweeping.sweep(
                 cfgs, seeds, outs, resume=args.resume, overwrite=args.overwrite,
                 checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,

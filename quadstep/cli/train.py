@@ -24,6 +24,7 @@ from typing import Any
 from quadstep import devices, distributed
 from quadstep.cli import common as _cli
 from quadstep.errors import Interrupted, QuadstepError, RunError
+from quadstep.runs import progress
 
 FLAGS = {
     "out": "--out",
@@ -42,6 +43,7 @@ FLAGS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # here: the defaults for --help; jax loads after the devices are set
     from quadstep.config import default_config
 
     d = default_config()
@@ -167,7 +169,7 @@ def resolve_config(args: argparse.Namespace, base: Any = None) -> Any:
 
 def _plan(args: argparse.Namespace) -> tuple[Any, int, Path]:
     """(config, seed, run directory) of the command line; --resume reads them from the run."""
-    from quadstep.runs import rundir
+    from quadstep.runs import rundir  # here: jax loads after the devices are set
 
     if not args.resume:
         seed = 0 if args.seed is None else args.seed
@@ -233,8 +235,9 @@ def _main(argv: list[str] | None) -> int:
     except QuadstepError as e:
         return _cli.error(e, FLAGS)
     args = build_parser().parse_args(argv)
+    # here: jax loads after the devices are set, and the processes have joined
     from quadstep import config as config_mod
-    from quadstep.runs import progress, rundir, training
+    from quadstep.runs import rundir, training
 
     if args.list_keys:
         lines = [
@@ -252,7 +255,7 @@ def _main(argv: list[str] | None) -> int:
         main = not joined or distributed.is_main()
         tb = None if args.tensorboard is None or not main else (args.tensorboard or out / rundir.TENSORBOARD)
         with progress.Reporter("quiet" if args.quiet or not main else "auto", tensorboard=tb) as report:
-            report(progress.config_text(cfg))
+            report(config_mod.describe(cfg))
             training.train(
                 cfg, seed, out, overwrite=args.overwrite, resume=bool(args.resume),
                 checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,

@@ -2,7 +2,7 @@
 
 An engine runs P genomes, each from K starts (``rollout.Start``; the same K for every
 genome, or each genome's own with a leading P axis), every episode the model's control
-step (``rollout.Model.step``) on its own physics.  ``run`` returns an ``Evaluation``:
+step (``step.Model.step``) on its own physics.  ``run`` returns an ``Evaluation``:
 the ``rules.Summary`` of each episode, and with ``record`` the per-step
 ``rollout.Trajectory``.  Two engines exist (``NAMES``): "mjx" and "native".
 """
@@ -14,9 +14,10 @@ from typing import Any, NamedTuple, Protocol
 import jax
 import numpy as np
 
+from quadstep import constants
 from quadstep.model import rollout, rules, success
 
-NAMES = ("mjx", "native")
+NAMES = constants.ENGINES
 """The engines: "mjx" (MJX, compiled by XLA: the engine on accelerators) and "native"
 (MuJoCo's C engine, ``mujoco.batch``, with the model's step compiled into its threads)."""
 

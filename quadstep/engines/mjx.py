@@ -1,6 +1,6 @@
 """The MJX engine: the model's control step scanned over an episode, vmapped over a batch.
 
-``make_rollout`` is one episode: ``mjx.step`` and ``rollout.Model.step`` in a
+``make_rollout`` is one episode: ``mjx.step`` and ``step.Model.step`` in a
 ``lax.scan``, keeping only the episode's ``State`` (or, with ``record``, every step's
 ``Trajectory`` row).  ``make_evaluate`` runs P genomes x K starts as one vmapped batch
 (the training generation's, split over devices with ``shard_map``); ``MJXEngine`` is the
@@ -23,7 +23,7 @@ import numpy as np
 from quadstep import _mjx, config, trace_cache
 from quadstep._mjx import mjx
 from quadstep.engines.base import Evaluation, check_batch
-from quadstep.model import ann, rollout, rules, terrain
+from quadstep.model import ann, rollout, rules, step, terrain
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 
 class _Carry(NamedTuple):
     data: Any  # mjx.Data
-    state: rollout.State
+    state: step.State
 
 
 def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..., Any]:
@@ -44,7 +44,7 @@ def make_rollout(world: World, cfg: Config, record: bool = False) -> Callable[..
     """
     steps = rollout.n_steps(cfg)
     template = _mjx.make_data(_mjx.put_model(world.model))
-    model = rollout.Model(world, cfg)
+    model = step.Model(world, cfg)
 
     def episode(mx: Any, genome: jax.Array, start: rollout.Start) -> Any:
         params = ann.unflatten(cfg.ann, genome)

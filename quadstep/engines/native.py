@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.batch
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
 from quadstep.engines import native_kernels as nk
 from quadstep.engines.base import Evaluation, check_batch
@@ -197,7 +198,7 @@ class NativeEngine:
 
     def _trajectories(self) -> rollout.Trajectory:
         traj = self.spec.record.unpack_rows(self.records)
-        done = self.rows[:, nk._leaf_offset(self.spec.row, "step")].astype(int)
+        done = self.rows[:, nk.leaf_offset(self.spec.row, "step")].astype(int)
         for n in np.flatnonzero(done < self.steps):  # the physics blew up: its last good step on
             for leaf in traj:
                 leaf[n, done[n] :] = leaf[n, max(done[n] - 1, 0)]
@@ -258,7 +259,6 @@ def shard(evaluate: Any, sharding: Any) -> Any:
     each process's host runs the episodes of its share), or ``evaluate`` itself for None."""
     if sharding is None:
         return evaluate
-    from jax.sharding import PartitionSpec as P
 
     spec = sharding.spec
     # check_vma=False: the callback's outputs carry no varying-manual-axes type

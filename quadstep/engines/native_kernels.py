@@ -1,12 +1,12 @@
 """The native engine's kernels: the model's step, generated from its JAX source for numba.
 
-A native episode lives in one float64 row (``Row``): its ``rollout.State``, what the
+A native episode lives in one float64 row (``Row``): its ``step.State``, what the
 physics reported at the step before, its step index and length, its genome and terrain,
 and what its feet touch.  ``build(world, cfg)`` writes one Python module of numba code:
 
 - ``step``: the callback's step of one simulation (``_native_step``): the rules' check of
   the physics step just taken (``rules.sane``), what the physics reports now, then
-  ``rollout.Model.step`` on what it reported at the step before (``mj_step`` leaves the
+  ``step.Model.step`` on what it reported at the step before (``mj_step`` leaves the
   derived fields one substep behind the state; the other engine reads them so);
 - ``contact``: what one contact touches (``rules.Rules.contact``);
 - ``running``, ``unstable``, ``last``, ``summary``, each with a ``_rows`` loop over a batch:
@@ -35,7 +35,7 @@ import numpy as np
 
 from quadstep import atomic, config, trace_cache
 from quadstep.engines import _mjdata, codegen
-from quadstep.model import ann, cpg, rollout, rules, terrain
+from quadstep.model import ann, cpg, rollout, rules, step, terrain
 from quadstep.model import world as world_mod
 
 if TYPE_CHECKING:
@@ -54,15 +54,15 @@ class Row(NamedTuple):
     """An episode's native state, one row of float64 (``_Layout``).
 
     state: its bookkeeping and CPGs.  prev: what the physics reported at the step before
-    (``rollout.Sensed``).  step: the next control step's index; steps: the episode's
+    (``step.Sensed``).  step: the next control step's index; steps: the episode's
     length.  genome (G,).  drawn: its terrain (``terrain.TerrainParams``; None: the
     world's).  feet: what the feet touch now, the callback's or over the contacts
     (``rules.Feet``).  contact (4,): one contact as the callback copied it in (geom1, geom2,
     dist, the point's z); hit (12,): what it touches (``rules.Rules.contact``).
     """
 
-    state: rollout.State
-    prev: rollout.Sensed
+    state: step.State
+    prev: step.Sensed
     step: Any
     steps: Any
     genome: Any
@@ -112,7 +112,7 @@ class _Spec(NamedTuple):
     """What the kernels are generated for: the model, the row layout and the record's, and
     the bookkeeping an episode starts with (``rules.Rules.init``, float64)."""
 
-    model: rollout.Model
+    model: step.Model
     row: _Layout
     record: _Layout
     tally0: rules.Tally
@@ -126,14 +126,14 @@ class _Spec(NamedTuple):
 
 def _spec(world: World, cfg: Config) -> _Spec:
     m = world.model
-    model = rollout.Model(world, cfg)
+    model = step.Model(world, cfg)
 
     def row() -> Row:
         cpg0 = cpg.CPGState(jnp.zeros((cpg.N_CPG, 2)), jnp.zeros((cpg.N_CPG, 2)))
         feet = rules.Feet(*(jnp.zeros(4, bool) for _ in range(3)))
         return Row(
             state=model.init(cpg0, jnp.float64),
-            prev=rollout.Sensed(jnp.zeros(m.nsensordata), jnp.zeros((4, 3)), feet),
+            prev=step.Sensed(jnp.zeros(m.nsensordata), jnp.zeros((4, 3)), feet),
             step=jnp.int32(0),
             steps=jnp.int32(0),
             genome=jnp.zeros(cfg.ann.n_genes),
@@ -183,7 +183,7 @@ def initial_rows(
     zeros = lambda a: np.zeros((n,) + np.shape(a))  # noqa: E731
     empty = spec.row.unpack_rows(np.zeros(spec.row.size))
     row = Row(
-        state=rollout.State(jax.tree.map(lambda a: np.broadcast_to(a, (n,) + a.shape), spec.tally0), cpgs),
+        state=step.State(jax.tree.map(lambda a: np.broadcast_to(a, (n,) + a.shape), spec.tally0), cpgs),
         prev=jax.tree.map(zeros, empty.prev),
         step=np.zeros(n, np.int32),
         steps=np.full(n, steps, np.int32),
@@ -204,7 +204,7 @@ def _native_step(spec: _Spec) -> Any:
     reported at the step before."""
     model, cfg = spec.model, spec.model.cfg
 
-    def step(row, sensordata, site_xpos, qpos, qvel):
+    def native_step(row, sensordata, site_xpos, qpos, qvel):
         r = spec.row.unpack(row)
         state = model.mark_unstable(r.state, (r.step > 0) & ~rules.sane(qpos, qvel))
         now = model.sensed(sensordata, site_xpos.reshape(-1, 3), r.feet)
@@ -216,7 +216,7 @@ def _native_step(spec: _Spec) -> Any:
         ctrl = jnp.where(jnp.isfinite(ctrl), ctrl, 0.0)  # MuJoCo is never handed a NaN target
         return spec.row.pack(new), ctrl, spec.record.pack(traj)
 
-    return step
+    return native_step
 
 
 def _contact(spec: _Spec) -> Any:
@@ -336,7 +336,7 @@ int64 addresses (``userdata`` holds the row's, the record's and the constants' a
 float64, exact below 2**53)."""
 
 
-def _leaf_offset(lay: _Layout, field: str) -> int:
+def leaf_offset(lay: _Layout, field: str) -> int:
     """The row offset of a field of ``Row`` (its first leaf)."""
     example = jax.tree.unflatten(lay.tree, list(range(lay.tree.num_leaves)))
     before = sum(len(jax.tree.leaves(getattr(example, f))) for f in Row._fields[: Row._fields.index(field)])
@@ -370,8 +370,8 @@ def _sources(world: World, cfg: Config) -> tuple[dict[str, str], dict[str, np.nd
         n_user=USERDATA, live=LIVE, n_row=n, n_rec=spec.record.size, n_sensors=spec.n_sensors,
         n_sites=3 * spec.n_sites, nq=spec.nq, nv=spec.nv, nu=spec.nu,
         n_step_consts=len(consts["step"]), n_contact_consts=len(consts["contact"]),
-        at_feet=_leaf_offset(spec.row, "feet"), at_contact=_leaf_offset(spec.row, "contact"),
-        at_step=_leaf_offset(spec.row, "step"), hit_bytes=8 * _leaf_offset(spec.row, "hit"),
+        at_feet=leaf_offset(spec.row, "feet"), at_contact=leaf_offset(spec.row, "contact"),
+        at_step=leaf_offset(spec.row, "step"), hit_bytes=8 * leaf_offset(spec.row, "hit"),
         **off._asdict(), **con._asdict(),
     )  # fmt: skip
     sources = {name: codegen.module_source([k], loop) for name, (k, loop) in kernels.items()}

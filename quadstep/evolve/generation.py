@@ -82,22 +82,6 @@ def strongly_typed(tree: Any) -> Any:
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
-class Keys(NamedTuple):
-    """The run's named keys: init (prior sample), train (generations), heldout
-    (success judged on starts that training never saw), validation (the final
-    choice of the champion among the last elites; never used for the judgement)."""
-
-    init: jax.Array
-    train: jax.Array
-    heldout: jax.Array
-    validation: jax.Array
-
-
-def run_keys(seed: int) -> Keys:
-    """The run's named keys, split from ``jax.random.key(seed)``."""
-    return Keys(*jax.random.split(jax.random.key(seed), 4))
-
-
 def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The genomes the champion is chosen from: the best-so-far genome, the n best of
     the last generation (population-based strategies keep it in their state) and, for a
@@ -135,44 +119,6 @@ def champion_candidates(state: EvolveState, n: int) -> tuple[np.ndarray, np.ndar
     return np.stack(g), np.array(f, np.float32), np.array(gen, np.int32)
 
 
-def generation_keys(keys: Keys, generation: int | jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(ask, starts, tell) keys of one generation."""
-    k_ask, k_starts, k_tell = jax.random.split(jax.random.fold_in(keys.train, generation), 3)
-    return k_ask, k_starts, k_tell
-
-
-START_SETS = ("training", "heldout", "validation", "confirmation")
-"""The start sets of a run, each from its own key: "training" (a generation's
-``rollout.n_starts``), "heldout" (``success.heldout_starts``, the judgement's),
-"validation" (``ga.champion_starts``, the champion's choice and the stop at success),
-"confirmation" (``ga.confirm_starts``, a second check of a candidate that passed
-validation; its key is folded from the validation key, so that the run's four keys,
-and every run made before it existed, stay as they were)."""
-
-
-def run_starts(
-    world: World, cfg: Config, keys: Keys | int, which: str, generation: int | jax.Array = 0
-) -> rollout.Start:
-    """One of a run's start sets (``START_SETS``), from the run's keys (or its seed).
-
-    generation: whose training starts ("training" only).  Returns a ``rollout.Start``
-    with a leading axis of the set's size.
-    """
-    keys = run_keys(keys) if isinstance(keys, int) else keys
-    if which == "training":
-        _, k_starts, _ = generation_keys(keys, generation)
-        return rollout.sample_starts(world, cfg, k_starts, cfg.rollout.n_starts)
-    if which == "heldout":
-        return rollout.sample_starts(world, cfg, keys.heldout, cfg.success.heldout_starts)
-    if which == "validation":
-        return rollout.sample_starts(world, cfg, keys.validation, cfg.ga.champion_starts)
-    if which == "confirmation":
-        return rollout.sample_starts(
-            world, cfg, jax.random.fold_in(keys.validation, 1), cfg.ga.confirm_starts
-        )
-    raise ValueError(f"start set {which!r}: choose one of {', '.join(START_SETS)}")
-
-
 def shardings(engine: str, n_devices: int | None = None) -> tuple[Any, Any]:
     """``devices.batch_shardings`` for an engine's generation: the native engine runs on
     one JAX device per process (its batch uses every core), MJX over ``n_devices`` per
@@ -198,7 +144,7 @@ class Evolver:
     ):  # fmt: skip
         self.world, self.cfg = world, cfg
         self.sharding, self.replicated = sharding, replicated
-        self.keys = run_keys(seed)
+        self.keys = rollout.run_keys(seed)
         self.strategy, self.params = make_strategy(cfg.ga, cfg.ann.n_genes)
         self.population_based = isinstance(self.strategy, PopulationBasedAlgorithm)
         self.engine = engines.resolve(engine)
@@ -248,22 +194,24 @@ class Evolver:
 
     def starts(self, generation: int | jax.Array) -> rollout.Start:
         """The generation's training starts (K = ``rollout.n_starts``)."""
-        return run_starts(self.world, self.cfg, self.keys, "training", generation)
+        return rollout.run_starts(self.world, self.cfg, self.keys, "training", generation)
 
     def _generation(
-        self, mx, es: EvolveState, keys: Keys | None = None, params: Any = None, evaluate: Any = None
+        self, mx, es: EvolveState, keys: rollout.Keys | None = None, params: Any = None, evaluate: Any = None
     ) -> tuple[EvolveState, GenMetrics]:
         # keys, params, evaluate: the run's own by default; ``quadstep.evolve.sweep`` passes each
         # run's keys and strategy params as vmapped arrays, and an evaluate for all runs at once
         keys = self.keys if keys is None else keys
         params = self.params if params is None else params
         evaluate = self.evaluate if evaluate is None else evaluate
-        k_ask, _, k_tell = generation_keys(keys, es.generation)
+        k_ask, _, k_tell = rollout.generation_keys(keys, es.generation)
         asked, sstate = self.strategy.ask(k_ask, es.strategy, params)
         if self.population_based:
             # generation 0 scores the prior sample that init() stored
             asked = jnp.where(es.generation == 0, es.strategy.population, asked)
-        summary = evaluate(mx, asked, run_starts(self.world, self.cfg, keys, "training", es.generation))
+        summary = evaluate(
+            mx, asked, rollout.run_starts(self.world, self.cfg, keys, "training", es.generation)
+        )
         if self.replicated is not None:
             # gathered before any reduction: a mean over shards would sum in another order
             summary = jax.lax.with_sharding_constraint(summary, self.replicated)

@@ -4,7 +4,7 @@ A sweep's runs differ only in their seeds and in values that keep every shape
 (``VMAPPED``: our GAs' mutation std and crossover rate); everything else of
 their configs is the same (``quadstep.runs.sweeping`` checks it).  The generation is
 ``Evolver._generation`` itself, vmapped over a leading run axis R with each run's own
-keys (``evolve.run_keys(seed)``), strategy params and state, so that run r of a sweep
+keys (``rollout.run_keys(seed)``), strategy params and state, so that run r of a sweep
 computes what ``train`` with run r's config and seed computes:
 
   block(mx, state (R, ...), keys (R,), params (R, ...), live (R,), n_total) -> (state, metrics (T, R, ...))
@@ -66,7 +66,7 @@ class SweepEvolver:
 
     ``init()`` stacks the runs' generation-0 states; ``block(mx, state, keys, params, live,
     n_total)`` runs ``ga.generations_per_call`` generations of every live run (those at or
-    past n_total, or not live, keep their state).  ``keys`` (stacked ``evolve.Keys``) are an
+    past n_total, or not live, keep their state).  ``keys`` (stacked ``rollout.Keys``) are an
     argument, so one compiled block serves every set of seeds; ``params`` (stacked strategy
     params) too where the runs' params differ, while runs that share theirs (``shared``) get
     them compiled in as constants, as a single run does (bit for bit: see the module).

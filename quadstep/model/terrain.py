@@ -24,13 +24,13 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from quadstep import constants as C
 
 if TYPE_CHECKING:
-    import jax
-
     from quadstep.model.world import World, WorldConfig
 
 KINDS = ("step", "stairs", "slope")
@@ -158,8 +158,6 @@ def alone(cfg: WorldConfig, params: TerrainParams) -> WorldConfig:
 def sample(key: jax.Array, world_cfg: WorldConfig, rcfg: Any, n: int) -> TerrainParams:
     """n terrains drawn from ``rollout.height_min .. height_max`` (ratio) and
     ``world.step_x +- rollout.step_x_noise`` (m), uniform; (n,) float32 each."""
-    import jax
-
     k_height, k_x = jax.random.split(key)
     ratio = jax.random.uniform(k_height, (n,), minval=rcfg.height_min, maxval=rcfg.height_max)
     dx = rcfg.step_x_noise * jax.random.uniform(k_x, (n,), minval=-1, maxval=1)
@@ -238,7 +236,5 @@ def model_fields(world: World, params: TerrainParams, xp: Any = np) -> dict[str,
 
 def apply(mx: Any, world: World, params: TerrainParams) -> Any:
     """The MJX model with one episode's terrain (params scalars; vmap it for a batch)."""
-    import jax.numpy as jnp
-
     fields = model_fields(world, params, jnp)
     return mx.replace(**{k: v.astype(getattr(mx, k).dtype) for k, v in fields.items()})

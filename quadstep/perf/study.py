@@ -40,7 +40,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from quadstep import devices
+import jax
+
+from quadstep import config as config_mod
+from quadstep import devices, engines
+from quadstep.model import rollout
+from quadstep.model import world as world_mod
 from quadstep.perf import report
 from quadstep.perf.timing import machine, measure, prepare_generation, prepare_physics, warm_start
 
@@ -84,12 +89,6 @@ def run(s: BenchSettings, log: Log = print) -> dict[str, Any]:
     Returns the JSON document: machine, config, cache_dir, main (a row per timed
     item; the MJX row has warm_start), mjx_over_native(_cpu) when native ran, scaling.
     """
-    import jax
-
-    from quadstep import config as config_mod
-    from quadstep.model import rollout
-    from quadstep.model import world as world_mod
-
     tmp = None
     cache_dir = s.cache_dir
     if cache_dir is None:
@@ -117,9 +116,6 @@ def _nthread(s: BenchSettings) -> int:
 def _main_rows(world: World, s: BenchSettings, cache_dir: str, log: Log) -> dict[str, Any]:
     """The main rows (the MJX and native training steps, physics only), the warm starts,
     logged; main, the ratios, default_engine."""
-    from quadstep import config as config_mod
-    from quadstep import engines
-
     default = engines.resolve("auto")
     items = [prepare_generation(world, s.cfg, s.n_devices, "mjx")]
     if s.native:
@@ -168,8 +164,6 @@ OPEN_LOOP_CEILING = "native physics only, one call"
 
 def _scaling(world: World, s: BenchSettings, log: Log) -> list[dict[str, Any]]:
     """The rows over population (short episodes), then over episode length, logged."""
-    from quadstep import config as config_mod
-
     cfg = s.cfg
     k = cfg.rollout.n_starts
     scaling = []
@@ -208,8 +202,6 @@ def _scaling_row(world: World, cfg: Config, key: str, value: float, s: BenchSett
 def _terrain_rows(world: World, s: BenchSettings, log: Log) -> dict[str, Any]:
     """Each engine's training step on the fixed step and with a terrain drawn per episode,
     timed round-robin together; the rows and drawn over fixed (env-steps/s), logged."""
-    from quadstep import config as config_mod
-
     drawn_cfg = config_mod.replace(s.cfg, {"rollout.random_terrain": True})
     engines = ("mjx", "native") if s.native else ("mjx",)
     items = []

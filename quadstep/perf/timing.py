@@ -8,7 +8,7 @@ round-robin and reports medians.  Also here: the machine's facts, the memory
 XLA assigns a compiled call, and the warm-start probe (a fresh process that
 compiles the training step from the persistent cache).
 
-Imports no jax at module level: the probe times its own imports.
+The warm-start probe's clock starts before its command imports this module.
 """
 
 from __future__ import annotations
@@ -22,10 +22,17 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NamedTuple, TextIO
 
+import jax
+import mujoco.batch
 import numpy as np
 
-from quadstep import devices
+from quadstep import _mjx, devices
+from quadstep import config as config_mod
+from quadstep._mjx import mjx
 from quadstep.errors import BenchError
+from quadstep.evolve import generation as evolve
+from quadstep.model import ann, rollout
+from quadstep.model import world as world_mod
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -44,8 +51,6 @@ def machine() -> dict[str, Any]:
     """The machine the figures come from: date, CPU, cores, load, jax devices, XLA flags, and
     whether XLA's backend optimisations are off (``JAX_DISABLE_MOST_OPTIMIZATIONS``, as the
     test suite sets it: figures made so are not the trained program's)."""
-    import jax
-
     return {
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "cpu": devices.cpu_model(),
@@ -81,8 +86,6 @@ def _mem_bytes(compiled: Any) -> dict[str, int]:
 
 def _device_peak() -> int | None:
     """The first device's own peak of bytes in use (GPUs), or None where it keeps no count (CPU)."""
-    import jax
-
     stats = jax.local_devices()[0].memory_stats()
     return None if not stats else int(stats.get("peak_bytes_in_use", 0)) or None
 
@@ -97,9 +100,6 @@ class Generation:
     """
 
     def __init__(self, world: World, cfg: Config, n_devices: int | None, engine: str = "mjx"):
-        import jax
-
-        from quadstep.evolve import generation as evolve
 
         batch, rep = evolve.shardings(engine, n_devices)
         self.n_devices = 1 if batch is None else batch.mesh.size
@@ -124,8 +124,6 @@ class Generation:
 
     def __call__(self) -> float:
         """Run one generation; its wall time, s."""
-        import jax
-
         t = time.perf_counter()
         self.state, m = self.block(self.mx, self.state, self.total)
         jax.block_until_ready((self.state, m))
@@ -180,8 +178,6 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
     compiled; info has its devices, trace and compile s and memory bytes.  The native
     engine's calls also report their split, s: physics_s (``Batch.step``, the controller in
     MuJoCo's threads inside it), host_s (the rest of the episodes' call)."""
-    from quadstep.model import rollout
-
     gen = Generation(world, cfg, n_devices, engine)
     native = gen.evolver.native
     if native:  # every episode to its end, as MJX steps them: env-steps/s counts simulated steps
@@ -203,10 +199,6 @@ def prepare_generation(world: World, cfg: Config, n_devices: int | None, engine:
 def _starts(world: World, cfg: Config) -> Any:
     """One start per episode of a generation (population x starts, genome-major), as a
     generation lays them out: fields (P*K, ...)."""
-    import jax
-
-    from quadstep.model import ann, rollout
-
     p, k = cfg.ga.population, cfg.rollout.n_starts
     genomes = ann.sample(cfg.ann, jax.random.key(0), p)
     return rollout.pair_up(genomes, rollout.sample_starts(world, cfg, jax.random.key(1), k))[1]
@@ -215,13 +207,6 @@ def _starts(world: World, cfg: Config) -> Any:
 def prepare_physics(world: World, cfg: Config, n_devices: int | None, nthread: int) -> list[Timed]:
     """Physics alone, constant servo targets: MJX (vmapped scan of mjx.step) and
     native (Batch.step, a call per step and one call per episode)."""
-    import jax
-    import mujoco.batch
-
-    from quadstep import _mjx
-    from quadstep._mjx import mjx
-    from quadstep.model import rollout
-
     starts = _starts(world, cfg)
     n, steps = int(starts.qpos.shape[0]), rollout.n_steps(cfg)
     batch, rep = devices.batch_shardings(n_devices)
@@ -292,19 +277,17 @@ def warm_start(cfg_dict: dict, cache_dir: str, n_devices: int, engine: str = "mj
 
 
 def compile_probe(
-    source: TextIO, cache_dir: str | None, n_devices: int | None, engine: str = "mjx"
+    source: TextIO, cache_dir: str | None, n_devices: int | None, engine: str = "mjx", t0: float | None = None
 ) -> dict[str, float]:
     """The warm-start probe's work: read a config as JSON from ``source``, compile its
     training step for ``engine`` (native: also build its batch).
 
-    Returns import_s, trace_s, compile_s and total_s (s): the clock starts before the
-    heavy imports, so a fresh process's import cost is in import_s; total_s ends when
-    the compiled step is ready to run its first generation.
+    t0: ``time.perf_counter()`` before the heavy imports (the command's, before it imported
+    this module), so a fresh process's import cost is in import_s.  Returns import_s,
+    trace_s, compile_s and total_s (s); total_s ends when the compiled step is ready to run
+    its first generation.
     """
-    t0 = time.perf_counter()
-    from quadstep import config as config_mod
-    from quadstep.model import world as world_mod
-
+    t0 = time.perf_counter() if t0 is None else t0
     devices.enable_compilation_cache(cache_dir)
     cfg = config_mod.from_dict(json.loads(source.read()))
     world = world_mod.load(cfg.world)

@@ -16,10 +16,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import jax
+import mujoco
+import mujoco.batch
 import numpy as np
 
-from quadstep import devices
+from quadstep import config as config_mod
+from quadstep import devices, engines
 from quadstep.errors import BenchError
+from quadstep.model import ann, rollout, success
+from quadstep.model import world as world_mod
 from quadstep.perf.timing import measure, prepare_generation
 
 if TYPE_CHECKING:
@@ -76,8 +82,6 @@ def load_genome(path: str | None, cfg: Config) -> tuple[np.ndarray, str]:
 
     Raises BenchError if the file cannot be read or holds a genome of another size.
     """
-    from quadstep.model import ann
-
     if not path:
         return np.asarray(
             ann.prior_mean(cfg.ann)
@@ -129,9 +133,6 @@ def solver_error(world: World, traj: Any, steps: int) -> float:
     solver and 50 line-search iterations at the same timestep, from the same
     starts; the error is the median over episodes of the largest torso
     distance over the first ``steps`` steps.  traj fields (K, T, ...)."""
-    import mujoco
-    import mujoco.batch
-
     m = copy.deepcopy(world.model)
     m.opt.iterations, m.opt.ls_iterations = 50, 50
     k = traj.qpos.shape[0]
@@ -149,8 +150,6 @@ def energy_drift(world: World, seconds: float = 2.0) -> float:
     """Relative change of total energy in passive free flight (native, no actuation,
     damping, gravity or constraints, a random spin) over ``seconds`` s: the
     integrator's drift at this timestep (dimensionless)."""
-    import mujoco
-
     m = copy.deepcopy(world.model)
     m.dof_damping[:] = 0.0
     # no constraints (joint limits would dissipate), no actuation, no gravity: energy must stay
@@ -177,12 +176,6 @@ def _quality(
 
     Lengths in mm, overshoot in deg, energy drift relative; fitness and success are means.
     """
-    import jax
-
-    from quadstep import config as config_mod
-    from quadstep import engines
-    from quadstep.model import rollout, success
-
     k = s.starts
     qcfg = config_mod.replace(cfg, {"rollout.episode_seconds": s.episode_s})
     starts = rollout.sample_starts(world, qcfg, jax.random.key(QUALITY_SEED), k)
@@ -213,13 +206,6 @@ def _reference(s: TuningSettings, nthread: int) -> dict:
 
     Returns fitness (mean E), success (rate) and unstable (episodes).
     """
-    import jax
-
-    from quadstep import config as config_mod
-    from quadstep import engines
-    from quadstep.model import rollout, success
-    from quadstep.model import world as world_mod
-
     ref_cfg = config_mod.override(
         s.cfg,
         [
@@ -282,9 +268,6 @@ def tuning(s: TuningSettings, log: Callable[[str], Any] = print) -> dict[str, An
     tuning_rows (``measure``'s rows), reference (``_reference``) and genome (its source).
     Raises BenchError for a setting index outside ``TUNING``.
     """
-    from quadstep import config as config_mod
-    from quadstep.model import world as world_mod
-
     if any(not 0 <= i < len(TUNING) for i in s.settings):
         raise BenchError(f"settings={list(s.settings)}: indices go from 0 to {len(TUNING) - 1}")
     settings = [TUNING[i] for i in s.settings or range(len(TUNING))]

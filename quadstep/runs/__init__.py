@@ -1,1 +1,2 @@
-"""Runs: the run directory, training, checkpoints, the final judgement, episodes, progress."""
+"""Runs: the run directory, the lifecycle train and sweep drive, checkpoints, the champion and
+the paper's judgement, recorded episodes, progress."""

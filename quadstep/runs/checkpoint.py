@@ -13,8 +13,8 @@ generation it resumes at (``ckpt-000040.npz``: generations 0-39 are done):
   meta            a JSON string: format, package versions, the resolved config and
                   its hash, the seed, the generation, the run's train key
 
-Every PRNG key of a run is derived from (seed, generation) (``evolve.run_keys``,
-``evolve.generation_keys``), so the seed and the generation counter are the
+Every PRNG key of a run is derived from (seed, generation) (``rollout.run_keys``,
+``rollout.generation_keys``), so the seed and the generation counter are the
 whole random state; the train key is stored to check that this still holds.
 
 Files are written atomically (a temporary file in the same directory, flushed
@@ -34,10 +34,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
-from quadstep import atomic
-from quadstep.errors import CheckpointError
+from quadstep import atomic, config
+from quadstep.errors import CheckpointError, ConfigError
+from quadstep.model import rollout
 from quadstep.versions import CHECKED
 
 FORMAT = 1
@@ -53,15 +55,12 @@ VERSION_KEYS = CHECKED
 
 
 def _key_str(path) -> str:
-    import jax
 
     return jax.tree_util.keystr(path).lstrip(".")
 
 
 def flatten_state(state: Any) -> dict[str, np.ndarray]:
     """{'state.<path>': array} for every leaf of a pytree (fetched to the host)."""
-    import jax
-
     leaves, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(state))
     return {f"state.{_key_str(p)}": np.asarray(x) for p, x in leaves}
 
@@ -72,8 +71,6 @@ def restore_state(arrays: dict[str, np.ndarray], template: Any, where: str = "ch
     Every leaf must be present with the template's shape and dtype; the leaves
     come back as numpy arrays.  Raises CheckpointError naming the first mismatch.
     """
-    import jax
-
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     out = []
     for p, t in leaves:
@@ -141,11 +138,8 @@ def listing(run_dir: str | Path) -> list[tuple[int, Path]]:
 
 
 def train_key_data(seed: int) -> list[int]:
-    import jax
 
-    from quadstep.evolve import generation as evolve
-
-    return np.asarray(jax.random.key_data(evolve.run_keys(seed).train)).tolist()
+    return np.asarray(jax.random.key_data(rollout.run_keys(seed).train)).tolist()
 
 
 def save(
@@ -165,8 +159,6 @@ def save(
     history: the best-so-far records so far, (generation, genome (G,), fitness E).
     Returns the checkpoint's path.
     """
-    from quadstep import config
-
     arrays = flatten_state(state)
     generation = int(arrays["state.generation"])
     if len(metrics) != generation:
@@ -240,9 +232,6 @@ def _as_today(saved: dict) -> dict:
     """A checkpoint's config dict with the fields added since filled in (the values its run
     was made with: ``config.from_saved_dict``), as ``config.to_dict`` writes one today; the
     dict as it is where it does not read as a config (the diff then names what differs)."""
-    from quadstep import config
-    from quadstep.errors import ConfigError
-
     try:
         return config.to_dict(config.from_saved_dict(saved))
     except (ConfigError, AttributeError, TypeError):
@@ -251,8 +240,6 @@ def _as_today(saved: dict) -> dict:
 
 def check_meta(meta: dict, path: Path, cfg_dict: dict, seed: int, versions: dict[str, str]) -> None:
     """CheckpointError unless the checkpoint is of this config, seed and these package versions."""
-    from quadstep import config
-
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {meta.get('format')!r}; this reads {FORMAT}")
     saved_v = meta.get("versions", {})

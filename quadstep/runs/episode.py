@@ -17,16 +17,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import jax
 import numpy as np
 
+from quadstep import constants, engines
 from quadstep.errors import RunError
+from quadstep.model import rollout, success, terrain
+from quadstep.model import world as world_mod
+from quadstep.runs import rundir
+from quadstep.viz import plots, video
 
 if TYPE_CHECKING:
     from quadstep.model.rollout import Start, Trajectory
     from quadstep.model.rules import Summary
     from quadstep.runs.run import Run
 
-START_SETS = ("heldout", "training")
+START_SETS = constants.EPISODE_STARTS
 
 
 @dataclass(frozen=True)
@@ -62,22 +68,16 @@ class Episode:
         """The world the episode walked: the run's, or its drawn terrain's own compiled world."""
         if self.terrain is None:
             return self.run.world
-        from quadstep.model import terrain
-        from quadstep.model import world as world_mod
 
         return world_mod.load(terrain.alone(self.run.cfg.world, self.terrain))
 
     @property
     def success(self) -> bool:
         """Crossed the step and reached the goal without falling (``success.episode_success``)."""
-        from quadstep.model import success
-
         return bool(success.episode_success(self.summary))
 
     def figures(self) -> dict[str, Any]:
         """What the evaluate command prints, as a dict (episode.json); times in s, distances in m."""
-        from quadstep.model import success
-
         s, dt, t, world = self.summary, self.dt, self.trajectory, self.world
         to_time = lambda i: None if int(i) < 0 else round(int(i) * dt, 3)  # noqa: E731
         # while the episode ran: a creature that fell may still tumble over the face afterwards
@@ -109,8 +109,6 @@ class Episode:
     def plot_path(self, path: str | Path | None = None) -> Path:
         """The torso's path from above, with the step and the goal (PNG; default a file in
         the run's eval directory)."""
-        from quadstep.viz import plots
-
         path = Path(path) if path is not None else self.default_dir() / "path.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         verdict = "succeeds" if self.success else "does not succeed"
@@ -120,8 +118,6 @@ class Episode:
     def plots(self, out: str | Path | None = None) -> list[Path]:
         """Every plot of the episode in directory ``out``: path, joint2 (paper Fig. 3), cpg,
         gait and torso PNGs (default: the run's eval directory)."""
-        from quadstep.viz import plots
-
         out = Path(out) if out is not None else self.default_dir()
         out.mkdir(parents=True, exist_ok=True)
         t, w, dt = self.trajectory, self.world, self.dt
@@ -145,8 +141,6 @@ class Episode:
     def video(self, path: str | Path | None = None, cfg: Any = None) -> Path:
         """Film the episode to path (.mp4 or .gif; default episode.mp4 in the run's eval
         directory); cfg: a ``viz.video.VideoConfig`` (default the run's).  Raises VideoError."""
-        from quadstep.viz import video
-
         path = Path(path) if path is not None else self.default_dir() / "episode.mp4"
         path.parent.mkdir(parents=True, exist_ok=True)
         return video.episode_video(
@@ -161,8 +155,6 @@ class Episode:
 
     def default_dir(self) -> Path:
         """RUN_DIR/eval-<engine>-<starts><N>[-<genome file>]: where the evaluate command writes."""
-        from quadstep.runs import rundir
-
         champion = self.genome_source == str(self.run.dir / rundir.BEST)
         tag = "" if champion else f"-{Path(self.genome_source).stem}"
         return self.run.dir / f"eval-{self.engine}-{self.starts}{self.start}{tag}"
@@ -171,12 +163,10 @@ class Episode:
 def starts_of(run: Run, which: str = "heldout") -> Start:
     """The seed's starts: its held-out ones (``success.heldout_starts``), or the
     ``rollout.n_starts`` of the generation that scored the champion ("training")."""
-    from quadstep.evolve import generation as evolve
-
     if which not in ("heldout", "training"):
         raise RunError(f"starts={which!r}: choose one of {', '.join(START_SETS)}")
     gen = max(run.best.generation if run.best is not None else 0, 0)
-    return evolve.run_starts(run.world, run.cfg, run.seed, which, gen)
+    return rollout.run_starts(run.world, run.cfg, run.seed, which, gen)
 
 
 def run_episode(
@@ -196,10 +186,6 @@ def run_episode(
     its compiled rollout is the one training's final evaluation used (same config), so the
     persistent compilation cache usually has it.
     """
-    import jax
-
-    from quadstep import engines
-
     if engine not in engines.NAMES:
         raise RunError(f"engine={engine!r}: choose one of {', '.join(engines.NAMES)}")
     g, source = run.genome_of(genome)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import textwrap
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -263,27 +262,3 @@ def as_reporter(log: Callable[[str], Any] | Reporter | None) -> Reporter:
     if log is None:
         return Reporter("quiet")
     return Reporter("lines", emit=log)
-
-
-def config_text(cfg: Any, default: Any = None, width: int = 100) -> str:
-    """The resolved config, one line per section; fields that differ from ``default`` get a *."""
-    import dataclasses
-    import json
-
-    from quadstep import config as config_mod
-
-    default = default or config_mod.default_config()
-    lines = ["config (* differs from the default):"]
-    for sec in dataclasses.fields(cfg):
-        ours, theirs = getattr(cfg, sec.name), getattr(default, sec.name)
-        parts = []
-        for f in dataclasses.fields(ours):
-            v = getattr(ours, f.name)
-            mark = "*" if v != getattr(theirs, f.name) else ""
-            parts.append(f"{mark}{f.name}={json.dumps(v)}")
-        lines.append(
-            textwrap.fill(
-                " ".join(parts), width=width, initial_indent=f"  {sec.name}: ", subsequent_indent=" " * 6
-            )
-        )
-    return "\n".join(lines)

@@ -17,15 +17,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from quadstep.errors import RunError
-from quadstep.runs import rundir
+from quadstep import config as config_mod
+from quadstep import engines
+from quadstep.errors import ConfigError, RunError, WorldError
+from quadstep.model import world as world_mod
+from quadstep.runs import judgement, rundir
+from quadstep.runs.episode import Episode, run_episode, starts_of
 
 if TYPE_CHECKING:
     from quadstep.config import Config
     from quadstep.engines.base import Engine, Evaluation
     from quadstep.model.world import World
-    from quadstep.runs.episode import Episode
-    from quadstep.studies.reproduction import Judgement
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,6 @@ class Run:
     @cached_property
     def world(self) -> World:
         """The compiled MuJoCo world of the run's config."""
-        from quadstep.model import world as world_mod
-
         return world_mod.load(self.cfg.world)
 
     @property
@@ -97,8 +97,6 @@ class Run:
         """The engine ``name`` ("mjx" or "native") recording one genome of this run's config
         from up to as many starts as any of its start sets has (built once per Run; MJX's
         compiles at the first episode, or loads from the compilation cache)."""
-        from quadstep import engines
-
         if name not in engines.NAMES:
             raise RunError(f"engine={name!r}: choose one of {', '.join(engines.NAMES)}")
         if name not in self._engines:
@@ -131,19 +129,15 @@ class Run:
         """The champion (or ``genome``) from every held-out start of the seed
         (``success.heldout_starts``, a key training never used), recorded: an ``Evaluation``
         with summary fields (n,), trajectory fields (n, T, ...) and ``success`` (n,)."""
-        from quadstep.runs.episode import starts_of
-
         eng = self.engine(engine)
         g, _ = self.genome_of(genome)
         return eng.evaluate(g, starts_of(self, "heldout"))
 
-    def judge(self, native: bool = True) -> Judgement:
-        """Judge the finished run as the paper's reproduction does (``studies.reproduction.judge``):
+    def judge(self, native: bool = True) -> judgement.Judgement:
+        """Judge the finished run as the paper's reproduction does (``judgement.judge``):
         success from the held-out starts in MJX (and native MuJoCo), the first successful
         generation, the climbing order, the front/hind joint-2 ratio."""
-        from quadstep.studies.reproduction import judge
-
-        return judge(self, native)
+        return judgement.judge(self, native)
 
     def episode(
         self,
@@ -164,8 +158,6 @@ class Run:
           seconds: episode length (default ``rollout.episode_seconds``).
           genome: a genome file or array (G,) instead of the champion.
         """
-        from quadstep.runs.episode import run_episode
-
         return run_episode(self, start, starts=starts, engine=engine, seconds=seconds, genome=genome)
 
 
@@ -176,16 +168,13 @@ def load(run_dir: str | Path, overrides: Iterable[str] = ()) -> Run:
     Raises RunError if the directory holds no run, ConfigError or WorldError if its
     config (with the overrides) cannot make a world.
     """
-    from quadstep import config as config_mod
-    from quadstep.model import world as world_mod
-
     saved = rundir.open_run(run_dir, overrides)
     config_mod.validate(saved.cfg)
     run = Run(saved.dir, saved.cfg, saved.seed, saved.meta)
     try:
         run.cfg.video.check(run.world.model)
-    except world_mod.WorldError:
+    except WorldError:
         raise
     except ValueError as e:
-        raise config_mod.ConfigError(str(e)) from None
+        raise ConfigError(str(e)) from None
     return run

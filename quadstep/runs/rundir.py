@@ -7,7 +7,7 @@ A run directory holds (``FILES``; ``describe`` prints it):
   metrics.csv       one row per generation (``METRIC_FIELDS``)
   best.npz          the champion genome (``np.load(path, allow_pickle=False)``)
   best_history.npz  every genome that raised the best-so-far fitness
-  summary.json      the champion judged on held-out starts (``quadstep.runs.judge``)
+  summary.json      the champion judged on held-out starts (``quadstep.runs.judgement``)
   fitness.png, fitness_spread.png, path.png, joint2.png   the plots
   best.mp4          a video of the champion
   checkpoints/      ckpt-GGGGGG.npz, the newest few (``quadstep.runs.checkpoint``)
@@ -36,6 +36,7 @@ from typing import IO, Any
 import numpy as np
 
 from quadstep import atomic
+from quadstep import config as config_mod
 from quadstep import versions as versions_mod
 from quadstep.errors import RunError
 from quadstep.runs import checkpoint
@@ -138,7 +139,6 @@ def _ours(path: Path) -> bool:
         return False
     if path.name == RUN:
         return isinstance(d, dict) and isinstance(d.get("seed"), int)
-    from quadstep import config as config_mod
 
     sections = {f.name for f in dataclasses.fields(config_mod.Config)}
     return (
@@ -279,8 +279,6 @@ class SavedRun:
 def open_run(run_dir: str | Path, overrides: Iterable[str] = ()) -> SavedRun:
     """The config (config.json, with 'section.field=value' ``overrides`` on top) and seed of
     the run in run_dir.  RunError if it holds no run, ConfigError for a bad config."""
-    from quadstep import config as config_mod
-
     d = Path(run_dir)
     if not d.is_dir():
         raise RunError(f"{d}: no such run directory; train one there with out={d}")

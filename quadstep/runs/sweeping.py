@@ -5,10 +5,10 @@
 state, metrics.csv, history, checkpoints, champion and summary, but with one compiled
 block for all of them (``quadstep.evolve.sweep``): one call runs every run's next
 generations, and the host then does, run by run, what ``train``'s loop does after a
-block (its rows, its until_success check, its checkpoint).  It is made of ``train``'s
-own steps (``training._setup``, ``_plan``, ``_begin``, ``_Loop``, ``_finish``), so a run
-of a sweep is a run: ``quadstep.load(out)`` reads it, ``train(resume=True)`` continues it
-alone, ``sweep(resume=True)`` continues them all.
+block (``lifecycle.Progress.after_block``: its rows, its until_success check, its
+checkpoint).  It is made of the steps ``train`` takes (``quadstep.runs.lifecycle``), so a
+run of a sweep is a run: ``quadstep.load(out)`` reads it, ``train(resume=True)``
+continues it alone, ``sweep(resume=True)`` continues them all.
 
 What differs from R runs made one by one: the wall-clock columns (the block's seconds
 are every run's: wall_s is the sweep's seconds per generation, env_steps_per_s a run's
@@ -31,8 +31,16 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import jax
+import numpy as np
+
+from quadstep import config as config_mod
+from quadstep import engines
 from quadstep.errors import ConfigError, Interrupted, RunError
-from quadstep.runs import checkpoint, progress, rundir, training, until_success
+from quadstep.evolve import strategies
+from quadstep.evolve import sweep as core_sweep
+from quadstep.runs import checkpoint, lifecycle, progress, rundir, until_success
+from quadstep.runs.run import load
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -87,8 +95,6 @@ def sweep(
       ConfigError, RunError, CheckpointError for bad input, before any run directory is
       written; ``SweepInterrupted`` on SIGINT or SIGTERM (checkpoints written).
     """
-    from quadstep.runs.run import load
-
     started = time.time() if started is None else started
     own_reporter = isinstance(log, str)
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
@@ -97,7 +103,7 @@ def sweep(
             raise RunError(f"compact={compact}: give a fraction of the runs, 0 (never) to 1")
         cfgs, seeds, outs = _runs(cfgs, seeds, outs)
         setups = [
-            training._setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
+            lifecycle.setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
             for c, s, o in zip(cfgs, seeds, outs, strict=True)
         ]
         _check_memory(setups)
@@ -108,7 +114,7 @@ def sweep(
                     held.enter_context(rundir.lock(s.out))
             logs = [_run_log(reporter, s) for s in setups]
             starts = [
-                training._plan(s, resume, overwrite, argv, lg) for s, lg in zip(setups, logs, strict=True)
+                lifecycle.plan(s, resume, overwrite, argv, lg) for s, lg in zip(setups, logs, strict=True)
             ]
             todo = [i for i, st in enumerate(starts) if not st.finished]
             if todo:
@@ -124,10 +130,6 @@ def sweep(
 
 def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
     """The R (config, seed, out) of a sweep, checked: ConfigError or RunError, nothing written."""
-    from quadstep import config as config_mod
-    from quadstep.evolve import generation as evolve
-    from quadstep.evolve import sweep as core_sweep
-
     seeds = list(seeds)
     if not seeds:
         raise RunError("seeds=[]: a sweep needs at least one run")
@@ -153,26 +155,24 @@ def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
                 f"{', '.join(core_sweep.VMAPPED)}; make them separate sweeps"
             )
         varied = config_mod.diff(first, config_mod.to_dict(c))
-        if varied and cfgs[0].ga.strategy not in evolve.GAS:
+        if varied and cfgs[0].ga.strategy not in strategies.GAS:
             raise ConfigError(
                 f"the sweep's run {i} differs from run 0 in {'; '.join(varied)}: with ga.strategy="
                 f"{cfgs[0].ga.strategy!r} these are baked into the strategy, so only the seeds may "
-                f"differ (or use {' or '.join(evolve.GAS)})"
+                f"differ (or use {' or '.join(strategies.GAS)})"
             )
     return cfgs, seeds, outs
 
 
 def _check_memory(setups: list) -> None:
-    """RunError if the sweep's batch would not fit (``training._check_memory``): MJX runs the
+    """RunError if the sweep's batch would not fit (``lifecycle.check_memory``): MJX runs the
     R x P x K episodes as one batch; the native engine runs each run's P x K in turn, which
     each run's own setup has checked."""
-    from quadstep import config as config_mod
-
     s, r = setups[0], len(setups)
     if r == 1 or s.evolver.engine == "native":
         return
     try:
-        training._check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),
+        lifecycle.check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),
                                s.world, s.evolver.engine)  # fmt: skip
     except RunError as e:
         raise RunError(
@@ -190,7 +190,7 @@ def _run_log(reporter: progress.Reporter, s) -> progress.Reporter:
 def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) -> None:
     """Compile the runs' block, write each run's first files, evolve them together, finish each."""
     cfg = setups[0].cfg
-    initial = [training._initial(s, st) for s, st in zip(setups, starts, strict=True)]
+    initial = [lifecycle.initial(s, st) for s, st in zip(setups, starts, strict=True)]
     mx = initial[0][0]
     states = [st for _, st in initial]
     live = [int(st.generation) < cfg.ga.generations and not start.stopped
@@ -210,7 +210,7 @@ def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) ->
         if batch is not None:
             start.meta["compile_s"] = batch.compile_s
         start.meta["sweep"] = {"runs": len(setups), "index": i, "outs": [str(x.out) for x in setups]}
-        training._begin(s, start, held)
+        lifecycle.begin(s, start, held)
     histories = [st.history for st in starts]
     run_s = 0.0
     if batch is not None:
@@ -222,13 +222,11 @@ def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) ->
         shared = shared or _analyser(s)
         an = copy.copy(shared)
         an.cfg = s.cfg  # the same episodes (the configs differ only in ga values), the run's own config
-        training._finish(s, start.meta, states[i], start.metrics, histories[i], run_s,
+        lifecycle.finish(s, start.meta, states[i], start.metrics, histories[i], run_s,
                          resume, plots, video, lg, an=an)  # fmt: skip
 
 
-def _analyser(s):
-    from quadstep import engines
-
+def _analyser(s: lifecycle.Setup) -> engines.Engine:
     return engines.make(s.world, s.cfg, name="mjx", record=True)
 
 
@@ -237,11 +235,6 @@ class _Batch:
     stacked state on the devices; ``live`` (one per batch run) is False for a frozen run."""
 
     def __init__(self, setups, runs: list[int], states: list, live: list[bool], mx):
-        import jax
-        import numpy as np
-
-        from quadstep.evolve import sweep as core_sweep
-
         t0 = time.perf_counter()
         self.runs, self.mx = runs, mx
         self.ev = core_sweep.SweepEvolver([setups[r].evolver for r in runs])
@@ -257,35 +250,31 @@ class _Batch:
 
     def step(self) -> Any:
         """The block's generations for every live run: their metrics (T, R, ...) on the host."""
-        import jax
-
         self.state, m = self.block(self.mx, self.state, self.ev.keys, self.ev.params, self.live, self.total)
         return jax.device_get(m)
 
     def unstack(self, b: int) -> Any:
-        from quadstep.evolve import sweep as core_sweep
-
         return core_sweep.unstack(self.state, b)
 
 
 def _evolve(
     setups, starts, logs, batch: _Batch, states: list, compact: float, reporter
 ) -> tuple[list, list, float]:
-    """The host loop: the block for the batch's runs, then each live run's rows, check and
-    checkpoint; the batch re-formed of the live runs once they are at most ``compact`` of it.
-    Returns (each run's final state, each run's best-so-far history, seconds)."""
-    import jax
-
+    """The host loop: the block for the batch's runs, then each live run's step after it
+    (``lifecycle.Progress.after_block``); the batch re-formed of the live runs once they are
+    at most ``compact`` of it.  Returns (each run's final state, each run's best-so-far
+    history, seconds)."""
     cfg = setups[0].cfg
     total = cfg.ga.generations
-    loops = [training._Loop(s, st.metrics, list(st.history), last_ckpt=int(x.generation))
-             for s, st, x in zip(setups, starts, states, strict=True)]  # fmt: skip
+    runs = [lifecycle.Progress(s, st.metrics, list(st.history), last_ckpt=int(x.generation))
+            for s, st, x in zip(setups, starts, states, strict=True)]  # fmt: skip
     checks = [until_success.SuccessCheck(s.world, s.cfg, s.seed) if s.cfg.ga.until_success else None
               for s in setups]  # fmt: skip
     states = list(states)
-    with training.deferred_signals() as caught, contextlib.ExitStack() as files:
+    with lifecycle.deferred_signals() as caught, contextlib.ExitStack() as files:
         fhs = [files.enter_context(open(s.out / rundir.METRICS, "a", newline="")) for s in setups]
         writers = [rundir.metrics_appender(fh) for fh in fhs]
+        signalled = lambda: caught[0] if caught else 0  # noqa: E731
         t_run = time.perf_counter()
         while batch.live.any():
             t = time.perf_counter()
@@ -293,37 +282,28 @@ def _evolve(
             wall = time.perf_counter() - t
             for b in [int(i) for i in batch.live.nonzero()[0]]:
                 r = batch.runs[b]
-                s, loop, check = setups[r], loops[r], checks[r]
-                states[r] = run_state = batch.unstack(b)
-                t_check = time.perf_counter()
-                rate = check(run_state) if check else None
-                loop.check_s += time.perf_counter() - t_check
-                loop.record(jax.tree.map(lambda x: x[:, b], m), wall, writers[r], rate)  # noqa: B023
-                fhs[r].flush()
-                succeeded = check is not None and until_success.reached(s.cfg, rate)
-                loop.save(run_state, force=bool(caught) or succeeded)
-                loop.report(logs[r])
-                if succeeded:
-                    logs[r](f"stopping at success: a candidate succeeds from at least {rate:.0%} of the "
-                            f"validation starts after generation {int(run_state.generation) - 1}")  # fmt: skip
-                batch.live[b] = not succeeded and int(run_state.generation) < s.cfg.ga.generations
+                states[r] = batch.unstack(b)
+                row = jax.tree.map(lambda x: x[:, b], m)  # noqa: B023
+                succeeded, _ = runs[r].after_block(states[r], row, wall, checks[r], fhs[r], writers[r],
+                                                   signalled, logs[r], key=f"check-{r}")  # fmt: skip
+                batch.live[b] = not succeeded and int(states[r].generation) < setups[r].cfg.ga.generations
             if caught:  # every run that evolved in the block checkpoints (a signal may land mid-loop)
-                for r, loop in enumerate(loops):
-                    if loop.last_ckpt < int(states[r].generation):
-                        loop.save(states[r], force=True)
+                for r, run in enumerate(runs):
+                    if run.last_ckpt < int(states[r].generation):
+                        run.save(states[r], force=True)
                 gen = max(int(x.generation) for x in states)
                 raise SweepInterrupted([s.out for s in setups], gen, total, caught[0])
             n_live = int(batch.live.sum())
             if 0 < n_live < len(batch.runs) and n_live <= compact * len(batch.runs):
-                runs = [batch.runs[b] for b in batch.live.nonzero()[0]]
-                batch = _Batch(setups, runs, states, [True] * n_live, batch.mx)
-                for r in runs:
+                live = [batch.runs[b] for b in batch.live.nonzero()[0]]
+                batch = _Batch(setups, live, states, [True] * n_live, batch.mx)
+                for r in live:
                     starts[r].meta["compile_s"] = round(
                         starts[r].meta.get("compile_s", 0.0) + batch.compile_s, 2
                     )
                 reporter(
                     f"{n_live} runs still evolving: the batch re-formed of them, compiled in {batch.compile_s:.1f} s"
                 )
-    for st, loop in zip(starts, loops, strict=True):
-        st.meta["check_s"] = round(st.meta.get("check_s", 0.0) + loop.check_s, 2)
-    return states, [loop.history for loop in loops], time.perf_counter() - t_run
+    for st, run in zip(starts, runs, strict=True):
+        st.meta["check_s"] = round(st.meta.get("check_s", 0.0) + run.check_s, 2)
+    return states, [run.history for run in runs], time.perf_counter() - t_run

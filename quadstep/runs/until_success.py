@@ -3,7 +3,7 @@
 After every compiled block the best-so-far genome and the last generation's best
 ``ga.champion_candidates`` (``evolve.champion_candidates``, the genomes the champion is
 chosen from at the end) are run from the ``ga.champion_starts`` validation starts
-(``evolve.run_starts(..., "validation")``: neither training's starts nor the held-out
+(``rollout.run_starts(..., "validation")``: neither training's starts nor the held-out
 judgement's), and the run stops once one of them succeeds (``success.episode_success``)
 from at least ``ga.stop_rate`` of them in both engines and then again from the
 ``ga.confirm_starts`` confirmation starts, in both engines.  The final judgement, on the
@@ -45,6 +45,7 @@ import numpy as np
 
 from quadstep import engines
 from quadstep.evolve import generation as evolve
+from quadstep.model import rollout
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -68,9 +69,9 @@ class SuccessCheck:
             raise ValueError("ga.until_success needs validation starts: set ga.champion_starts >= 1")
         self.world, self.cfg = world, cfg
         self.n = 1 + cfg.ga.champion_candidates
-        self.starts = evolve.run_starts(world, cfg, seed, "validation")
+        self.starts = rollout.run_starts(world, cfg, seed, "validation")
         self.confirmation = (
-            evolve.run_starts(world, cfg, seed, "confirmation") if cfg.ga.confirm_starts else None
+            rollout.run_starts(world, cfg, seed, "confirmation") if cfg.ga.confirm_starts else None
         )
         k, first = cfg.ga.champion_starts, cfg.ga.check_first_starts
         self.first = first if 0 < first < k else k

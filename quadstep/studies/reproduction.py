@@ -28,45 +28,29 @@ parts (``train_seed``).
 
 from __future__ import annotations
 
-import collections
 import csv
-import json
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any
+
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
 from quadstep import atomic
-from quadstep import constants as C
-from quadstep.errors import QuadstepError, RunError
-from quadstep.runs import rundir
+from quadstep import config as config_mod
+from quadstep.errors import Interrupted, QuadstepError, RunError
+from quadstep.runs import checkpoint, progress, rundir, sweeping, training
+from quadstep.runs.judgement import COLUMNS, WALL, fmt, fmt_share, judge, recorded_wall
+from quadstep.runs.run import load
+from quadstep.viz import plots
 
 if TYPE_CHECKING:
     from quadstep.config import Config
-    from quadstep.engines.base import Engine, Evaluation
-    from quadstep.model.rollout import Start
+    from quadstep.engines.base import Evaluation
     from quadstep.model.world import World
-    from quadstep.runs.run import Run
-
-WALL = "wall.json"
-"""A seed's wall-clock seconds over all its training parts (beside its run files)."""
-PAPER_ORDER = C.PAPER_CLIMB_ORDER
-
-COLUMNS = (
-    ("seed", "seed"),
-    ("success_mjx", "success (MJX, held-out)"),
-    ("success_native", "success (native MuJoCo)"),
-    ("succeeded", "≥ success.rate"),
-    ("first_success_generation", "first success (generation)"),
-    ("time_to_success_s", "stopped at success (s)"),
-    ("median_final_distance_m", "final distance (m, median)"),
-    ("best_fitness", "best fitness E"),
-    ("wall_s", "wall time (s)"),
-    ("climb_order", "climb order (most common)"),
-    ("paper_order_share", "paper's order share"),
-    ("front_hind_j2_ratio", "front/hind joint-2 amplitude"),
-)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -107,9 +91,6 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
     checkpoint) past cfg's ga.generations, files that are not a run, or an unreadable
     config.json or run.json; and, even with ``force``, when it is not a directory.
     """
-    from quadstep import config as config_mod
-    from quadstep.runs import checkpoint
-
     d = Path(run_dir)
     if d.exists() and not d.is_dir():
         raise RunError(f"seed {seed}: {d} exists and is not a directory; move it, or choose another out=")
@@ -167,20 +148,6 @@ def plan_seed(cfg: Config, seed: int, run_dir: str | Path, force: bool = False) 
     return "extend" if g_have < g_want else "keep"
 
 
-def recorded_wall(run_dir: str | Path, meta: dict[str, Any] | None = None) -> float:
-    """The wall seconds the training parts of the run in run_dir recorded: wall.json's
-    (which the reproduction writes), else run.json's compile_s + run_s (a run that
-    ``python -m quadstep.train`` made, or one never finished: 0 for what it lacks).
-    meta: run.json, if already read."""
-    d = Path(run_dir)
-    try:
-        return float(json.loads((d / WALL).read_text())["wall_s"])
-    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError, ValueError):
-        pass
-    meta = rundir.read_meta(d) if meta is None else meta
-    return float(meta.get("compile_s", 0) or 0) + float(meta.get("run_s", 0) or 0)
-
-
 def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, plan: str) -> float | None:
     """Train, extend or resume one seed as ``plan_seed`` planned; the wall seconds its run
     has taken in all, also written to wall.json (None when kept).
@@ -193,9 +160,6 @@ def train_seed(cfg: Config, seed: int, run_dir: Path, n_devices: int | None, pla
     was killed outright (SIGKILL, a crash) recorded nothing, so its seconds are lost and
     the wall time of a seed resumed after that is a lower bound (run.json's compile_s is
     the last finished part's)."""
-    from quadstep.errors import Interrupted
-    from quadstep.runs import progress, training
-
     if plan not in PLANS:
         raise RunError(f"plan={plan!r}: choose one of {', '.join(PLANS)}")
     if plan == "keep":
@@ -236,9 +200,6 @@ def sweep_seeds(
     runs of a sweep are one compiled program): one of the unfinished runs (resumed, bit for bit),
     then one of the new ones.  Each seed's wall.json gets its sweep's seconds (shared by every
     run in it: not the seed's own cost) added to what it had recorded."""
-    from quadstep.errors import Interrupted
-    from quadstep.runs import progress, sweeping
-
     for seed in seeds:
         if plans[seed] == "keep":
             print(f"seed {seed}: {out / f'seed{seed}'} already holds this finished run; keeping it")
@@ -266,92 +227,8 @@ def sweep_seeds(
         record()
 
 
-class Judgement(NamedTuple):
-    """A finished run judged as the reproduction does.
-
-    row: the table's row (``COLUMNS``); heldout: the champion's MJX ``Evaluation`` from
-    every held-out start (summary (n,), trajectory (n, T, ...)).
-    """
-
-    row: dict[str, Any]
-    heldout: Evaluation
-
-    def text(self) -> str:
-        """The row as aligned 'label  value' lines."""
-        shares = ("success_mjx", "success_native", "paper_order_share")
-        cell = lambda c: fmt_share(self.row.get(c)) if c in shares else fmt(self.row.get(c))  # noqa: E731
-        return "\n".join(f"{label:32s} {cell(c)}" for c, label in COLUMNS)
-
-
-def judge(run: Run, native: bool = True) -> Judgement:
-    """Judge a finished run's champion from its seed's held-out starts, in MJX (and, with
-    ``native``, in native MuJoCo); find its first successful generation and its climbing order."""
-    import numpy as np
-
-    from quadstep.evolve import generation as evolve
-    from quadstep.viz import plots
-
-    an = run.engine("mjx")
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
-    held = an.evaluate(run.best_genome, starts)
-    ok = held.success
-    row = {
-        "seed": run.seed,
-        "success_mjx": float(ok.mean()),
-        "succeeded": bool(ok.mean() >= run.cfg.success.rate),
-        "median_final_distance_m": float(np.median(held.summary.final_distance)),
-        "best_fitness": run.best.fitness,
-        "success_native": None,
-    }
-    if native:
-        row["success_native"] = float(run.engine("native").evaluate(run.best_genome, starts).success.mean())
-    row["first_success_generation"] = first_success_generation(run, an, starts)
-    orders = [o for o, good in zip(held.climb_orders(), ok, strict=True) if good]
-    row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)
-    if orders:
-        common, _ = collections.Counter(orders).most_common(1)[0]
-        row["climb_order"] = "-".join(common)
-        row["paper_order_share"] = sum(o == PAPER_ORDER for o in orders) / len(orders)
-        t = held.trajectory
-        ratios = [plots.amplitude_ratio(t.qpos_joints[i], t.active[i]) for i in np.nonzero(ok)[0]]
-        row["front_hind_j2_ratio"] = float(np.median(ratios))
-    row["wall_s"] = recorded_wall(run.dir, run.meta)
-    # until_success: when the run stopped (validation success), from train()'s start
-    row["time_to_success_s"] = (run.summary or {}).get("until_success", {}).get("time_to_success_s")
-    return Judgement(row, held)
-
-
-def first_success_generation(run: Run, an: Engine, starts: Start) -> int | None:
-    """The first generation whose best-so-far genome succeeds from the held-out starts.
-
-    Walks best_history.npz (every genome that raised the best-so-far fitness) in order;
-    None if none of them succeeds.
-    """
-    for g, genome, _ in run.history:
-        if an.evaluate(genome, starts).success.mean() >= run.cfg.success.rate:
-            return int(g)
-    return None
-
-
-def fmt(v: Any) -> str:
-    """A table cell: – for None, yes/no, 3 significant figures (all the integer digits past 100)."""
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.2f}" if abs(v) < 10 else f"{v:.1f}" if abs(v) < 100 else f"{v:.0f}"
-    return str(v)
-
-
-def fmt_share(v: float | None) -> str:
-    return "–" if v is None else f"{v:.0%}"
-
-
 def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
     """results.csv and results.md in out: one row per seed; the criterion is cfg.success's."""
-    import numpy as np
-
     with open(out / "results.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=[c for c, _ in COLUMNS])
         w.writeheader()
@@ -386,13 +263,7 @@ def write_figures(
     rows: Sequence[dict[str, Any]], helds: dict[int, Evaluation], worlds: dict[int, World], out: Path
 ) -> None:
     """fig2_paths.png (every seed's best path from above) and fig3_joint2.png (the best seed's)."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from quadstep.viz import plots
 
     seeds = [r["seed"] for r in rows]
     world = worlds[seeds[0]]
@@ -448,9 +319,6 @@ def reproduce(
     run (``plan_seed``).  ``sweep``: train the seeds as one compiled program (``sweep_seeds``),
     the same runs, bit for bit, with the native engine.  With ``table_only`` nothing is trained and a finished run of
     another seed is refused before any is judged.  RunError if no seed has a finished run."""
-    from quadstep import config as config_mod
-    from quadstep.runs.run import load
-
     out = Path(out)
     if table_only:
         for seed in seeds:

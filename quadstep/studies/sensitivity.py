@@ -22,11 +22,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import jax
 import numpy as np
 
-if TYPE_CHECKING:
-    import jax
+from quadstep import engines
+from quadstep.model import rollout
+from quadstep.runs.run import load
 
+if TYPE_CHECKING:
     from quadstep.config import Config
     from quadstep.model.rollout import Start
     from quadstep.model.world import World
@@ -59,10 +62,6 @@ def spread(
     first with every weight moved by ``ulps`` float32 units in the last place, up or down
     at random (from ``key``), from ``starts`` (K starts) in the native engine (one batch of
     R x K episodes, each as it would run alone)."""
-    import jax
-
-    from quadstep import engines
-
     check(replicates, ulps)
     g = np.asarray(genome, np.float32)
     if g.shape != (cfg.ann.n_genes,):
@@ -90,8 +89,6 @@ def paths(
     """One genome's per-start success (K,) bool in each engine: "native" (the training
     engine, the stop's check and the native judgement) and, with ``mjx``, "mjx" (the
     held-out judgement)."""
-    from quadstep import engines
-
     g = np.asarray(genome, np.float32)
     k = int(np.shape(starts.qpos)[0])
     out = {"native": engines.make(world, cfg, 1, k, name="native").evaluate(g, starts).success}
@@ -104,20 +101,17 @@ def paths(
 
 def run_figures(key: jax.Array, run_dir: str | Path, which: str = "heldout", replicates: int = 8,
                 ulps: int = 1, mjx: bool = False) -> dict[str, Any]:  # fmt: skip
-    """A run's champion (best.npz) from one of its start sets (``evolve.START_SETS``): the
+    """A run's champion (best.npz) from one of its start sets (``rollout.START_SETS``): the
     successes in each code path and over the perturbed replicates, and the bar it is judged
     by there (``success.rate`` for the held-out starts, ``ga.stop_rate`` for the others).
     JSON-able.  ValueError (before anything runs) for a run without a champion or without
     that start set, or bad replicates / ulps."""
-    from quadstep.evolve import generation as evolve
-    from quadstep.runs.run import load
-
     check(replicates, ulps)
     run = load(run_dir)
     g = run.best_genome
     if g is None:
         raise ValueError(f"{run_dir} holds no best genome (best.npz): train the run first")
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, which)  # names the sets if unknown
+    starts = rollout.run_starts(run.world, run.cfg, run.seed, which)  # names the sets if unknown
     if int(np.shape(starts.qpos)[0]) < 1:
         raise ValueError(f"{run_dir} has no {which} starts (its config sets 0 of them): choose heldout")
     by_path = paths(run.world, run.cfg, g, starts, mjx)

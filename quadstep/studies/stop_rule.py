@@ -26,7 +26,14 @@ from __future__ import annotations
 import time
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import jax
 import numpy as np
+
+from quadstep import engines
+from quadstep.evolve import generation as evolve
+from quadstep.model import rollout
+from quadstep.model import world as world_mod
+from quadstep.runs import champion
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -47,16 +54,9 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
     Returns a JSON-able dict: seed, setup_s (seconds to the first block: imports of the
     process aside, building and compiling), blocks (one per block: generation,
     block_s, native_validation_s, candidates: [{key, generation_found, rates: {set: {engine:
-    rate}}, stage_s: {set: {engine: s}}}]), final (the champion ``judge.choose_champion``
+    rate}}, stage_s: {set: {engine: s}}}]), final (the champion ``champion.choose_champion``
     picks after the last block, with this config's rule: chosen_from, heldout {engine: rate}).
     """
-    import jax
-
-    from quadstep import engines
-    from quadstep.evolve import generation as evolve
-    from quadstep.model import world as world_mod
-    from quadstep.runs import judge
-
     t0 = time.perf_counter()
     world = world_mod.load(cfg.world)
     engine = engines.resolve(cfg.rollout.engine)
@@ -65,7 +65,7 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
     state, mx, total = ev.init(), ev.model(), np.int32(cfg.ga.generations)
     block = ev.block.lower(mx, state, total).compile()
     n = 1 + cfg.ga.champion_candidates
-    starts = {s: evolve.run_starts(world, cfg, seed, s) for s in SETS}
+    starts = {s: rollout.run_starts(world, cfg, seed, s) for s in SETS}
     val_batch = engines.make(world, cfg, n, cfg.ga.champion_starts, name="native")
     singles = {s: engines.make(world, cfg, 1, int(starts[s].qpos.shape[0]), name="native") for s in SETS}
     an = engines.make(world, cfg, name="mjx", record=True)
@@ -104,7 +104,7 @@ def trace(cfg: Config, seed: int, floor: float = 0.8, log: Any = print) -> dict[
             f"{max([c['rates']['validation']['native'] for c in row['candidates']], default=float('nan')):.2f}"
         )
     # a rule that never stops ends as the run does: the final choice, then the judgement
-    choice = judge.choose_champion(an, cfg, seed, state, history)
+    choice = champion.choose_champion(an, cfg, seed, state, history)
     g = np.asarray(choice["best"].genome, np.float32)
     out["final"] = {
         "chosen_from": choice["chosen_from"],

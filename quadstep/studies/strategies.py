@@ -35,10 +35,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
+from quadstep import config as config_mod
 from quadstep.errors import RunError
+from quadstep.model import rollout
 from quadstep.runs import rundir
+from quadstep.runs.run import load
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -219,9 +224,6 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
     """The arm's config (with ``setting`` over its updates), until_success on, and as many
     generations as ``budget`` env-steps buy at its population x starts x steps; every arm
     but the default with the engine settings it was measured with (``MEASURED_BEFORE``)."""
-    from quadstep import config as config_mod
-    from quadstep.model import rollout
-
     root = Path(__file__).resolve().parents[2]
     cfg = config_mod.load(root / a.base) if a.base else config_mod.default_config()
     pinned = {} if a.name == "default" else MEASURED_BEFORE
@@ -233,8 +235,6 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
 
 def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
     """Train (or keep) one run of the study and return its outcome (``outcome``)."""
-    from quadstep import config as config_mod
-
     run_dir = Path(run_dir)
     cfg_file = run_dir.parent / "config.json"
     # before a finished run is kept: an arm whose setting changed (the default of 18
@@ -268,9 +268,6 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
 def outcome(run_dir: Path, wall_s: float) -> dict[str, Any]:
     """A finished run's figures: held-out success (MJX from summary.json, native MuJoCo
     re-run here), the stop, the time to success (module docstring), best fitness."""
-    from quadstep.model import rollout
-    from quadstep.runs.run import load
-
     run = load(run_dir)
     s = rundir.read_summary(run_dir)
     native_rate = float(run.heldout("native").success.mean())
@@ -497,10 +494,8 @@ def plot(
     """Fraction of seeds with a successful gait against wall time, one curve per arm; runs as
     `all_outcomes` gives it (read from out when None)."""
     runs = all_outcomes(out, arms) if runs is None else runs
-    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     t_max = 60.0

@@ -28,9 +28,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import jax
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
+from quadstep import config as config_mod
+from quadstep import constants as C
+from quadstep import engines
 from quadstep.errors import RunError
+from quadstep.model import rollout, success, terrain
+from quadstep.model import world as world_mod
+from quadstep.runs.run import load
+from quadstep.studies import strategies
+from quadstep.viz import video
 
 if TYPE_CHECKING:
     from quadstep.config import Config
@@ -89,8 +100,6 @@ def case(name: str) -> Case:
 
 def case_config(c: Case) -> Config:
     """The case's config: the default with its updates and the stop at success."""
-    from quadstep import config as config_mod
-
     cfg = config_mod.default_config().replace({**c.updates, "ga.until_success": True})
     config_mod.validate(cfg)
     return cfg
@@ -98,8 +107,6 @@ def case_config(c: Case) -> Config:
 
 def train(cases: list[Case], seeds: list[int], out: Path, log=print) -> None:
     """Train (or keep) every case's run of every seed (``strategies.train_one``)."""
-    from quadstep.studies import strategies
-
     for seed in seeds:
         for c in cases:
             strategies.train_one(case_config(c), seed, out / c.name / f"seed{seed}", log=log)
@@ -108,10 +115,7 @@ def train(cases: list[Case], seeds: list[int], out: Path, log=print) -> None:
 def drawn_starts(run: Run, ratios: np.ndarray, face_x: float | None = None):
     """The run's held-out starts, every one on each step height of ``ratios`` (H,) at
     ``face_x`` (default: the run's world.step_x): a ``rollout.Start`` of H x n episodes."""
-    from quadstep.evolve import generation as evolve
-    from quadstep.model import rollout, terrain
-
-    base = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
+    base = rollout.run_starts(run.world, run.cfg, run.seed, "heldout")
     n, h = int(base.qpos.shape[0]), len(ratios)
     tile = lambda a: np.tile(np.asarray(a), (h,) + (1,) * (np.ndim(a) - 1))  # noqa: E731
     x = run.cfg.world.step_x if face_x is None else face_x
@@ -126,8 +130,6 @@ class Judge:
     every run of one world kind and network (built once: the batch and the compiled code)."""
 
     def __init__(self, cfg: Config, n: int):
-        from quadstep import engines
-        from quadstep.model import world as world_mod
 
         self.world = world_mod.load(cfg.world)
         self.cfg, self.n = cfg, n
@@ -143,8 +145,6 @@ class Judge:
 
 def limits(world, summary, traj, ok: np.ndarray) -> dict[str, float | None]:
     """Where the failing episodes (``~ok``) of one height fail (module docstring)."""
-    from quadstep import constants as C
-
     bad = ~ok
     if not bad.any():
         return {"front_foot_max_m": None, "servo_saturated": None, "fallen": 0.0}
@@ -178,11 +178,6 @@ def judge_key(cfg: Config) -> tuple:
 def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
     """A champion on every height of ``HEIGHTS`` in both engines, with the failures' limits;
     for a generalist also on held-out drawn terrains inside and outside its range."""
-    import jax
-
-    from quadstep.evolve import generation as evolve
-    from quadstep.model import success
-
     n = run.cfg.success.heldout_starts
     starts = drawn_starts(run, np.array(HEIGHTS))
     got = judge.run(run.best_genome, starts)
@@ -204,7 +199,7 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
         held = []
         for lo, hi in ranges.values():
             cfg = run.cfg.replace({"rollout.height_min": lo, "rollout.height_max": hi})
-            held.append(evolve.run_starts(run.world, cfg, run.seed, "heldout"))
+            held.append(rollout.run_starts(run.world, cfg, run.seed, "heldout"))
         # both ranges' n starts in one of the judge's batches (len(HEIGHTS) x n episodes)
         both = judge.run(run.best_genome, _padded(jax.tree.map(lambda *a: np.concatenate(a), *held), judge.n))
         ok_mjx, ok_nat = success.episode_success(both["mjx"][0]), success.episode_success(both["native"])
@@ -221,8 +216,6 @@ def judge_run(judge: Judge, run: Run) -> dict[str, Any]:
 
 def _padded(starts, n: int):
     """Starts repeated up to n episodes (the judge's batch size)."""
-    import jax
-
     k = int(starts.qpos.shape[0])
     reps = -(-n // k)
     return jax.tree.map(lambda a: np.concatenate([np.asarray(a)] * reps)[:n], starts)
@@ -230,8 +223,6 @@ def _padded(starts, n: int):
 
 def judge_all(out: Path, cases: list[Case], seeds: list[int], log=print) -> dict[str, Any]:
     """Judge every trained run (kept in ``out/judged.json``; a run judged before is kept)."""
-    from quadstep.runs.run import load
-
     path = out / "judged.json"
     judged = json.loads(path.read_text()) if path.is_file() else {}
     judges: dict[tuple, Judge] = {}
@@ -314,10 +305,7 @@ def limits_table(judged: dict[str, Any], key: str) -> str:
 
 def plot_heights(judged: dict[str, Any], path: Path) -> Path:
     """Success (MJX) against step height, one line per run: specialists and generalists."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for key, j in sorted(judged.items()):
@@ -351,17 +339,10 @@ def plot_heights(judged: dict[str, Any], path: Path) -> Path:
 def plot_profile(run: Run, path: Path, n: int = 8) -> Path:
     """Side view of a champion's torso and front-foot paths from n held-out starts over its
     own terrain (stairs, slope), the ground drawn from ``terrain.ground_height``."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import jax
-    import matplotlib.pyplot as plt
-
-    from quadstep.evolve import generation as evolve
-    from quadstep.model import terrain
 
     an = run.engine("mjx")
-    starts = evolve.run_starts(run.world, run.cfg, run.seed, "heldout")
+    starts = rollout.run_starts(run.world, run.cfg, run.seed, "heldout")
     ev = an.evaluate(run.best_genome, jax.tree.map(lambda a: a[:n], starts))
     t = ev.trajectory
     xs = np.linspace(-0.3, run.cfg.world.goal_x + 0.4, 600)
@@ -402,16 +383,10 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
     successful held-out start (the world compiled with that step)."""
     import dataclasses
 
-    from quadstep import engines
-    from quadstep.evolve import generation as evolve
-    from quadstep.model import world as world_mod
-    from quadstep.runs.run import load
-    from quadstep.viz import video
-
     run = load(out / key)
     cfg = run.cfg.replace({"world.step_height_ratio": height, "rollout.random_terrain": False})
     w = world_mod.load(cfg.world)
-    starts = evolve.run_starts(w, cfg, run.seed, "heldout")
+    starts = rollout.run_starts(w, cfg, run.seed, "heldout")
     ev = engines.make(w, cfg, name="mjx", record=True).evaluate(run.best_genome, starts)
     ok = np.nonzero(ev.success)[0]
     i = int(ok[0]) if len(ok) else 0
@@ -423,8 +398,6 @@ def climb_gif(out: Path, key: str, height: float, path: Path) -> Path:
 def report(out: Path, judged: dict[str, Any], cases: list[Case], gif: bool = True) -> str:
     """Write ``out/terrain.md`` (the tables), ``out/terrain_heights.png``, the stairs' and
     the slope's side views and (``gif``) ``out/highest_climb.gif``; return the markdown."""
-    from quadstep.runs.run import load
-
     out.mkdir(parents=True, exist_ok=True)
     parts = [
         "## Every champion on every step height (held-out success, MJX / native)\n",

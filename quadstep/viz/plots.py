@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from quadstep import atomic
 from quadstep import constants as C  # noqa: E402
 
 if TYPE_CHECKING:
@@ -148,8 +149,6 @@ def amplitude_ratio(qpos_joints: np.ndarray, active: np.ndarray | None = None) -
 def _save(fig, path) -> Path:
     """Write the figure as a PNG atomically (a full disk leaves the old file, never a part of
     a new one) and close it."""
-    from quadstep import atomic
-
     path = Path(path)
     try:
         fig.tight_layout()

@@ -29,9 +29,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import imageio.v2 as imageio
+import imageio.v3 as iio
 import mujoco
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
+import quadstep
+from quadstep import atomic
 from quadstep.errors import VideoError
 
 if TYPE_CHECKING:
@@ -183,7 +188,6 @@ def _add_flag(scene, world) -> None:
 
 
 def _font(size: int):
-    from PIL import ImageFont
 
     try:
         return ImageFont.load_default(size=size)
@@ -192,7 +196,6 @@ def _font(size: int):
 
 
 def _caption(img: np.ndarray, text: str, font) -> np.ndarray:
-    from PIL import Image, ImageDraw
 
     im = Image.fromarray(img)
     d = ImageDraw.Draw(im)
@@ -230,8 +233,6 @@ def captions_for(world: World, qpos: np.ndarray, timestep: float, summary: Any =
 def _check_mujoco_gl() -> None:
     """VideoError if MUJOCO_GL was a value MuJoCo refuses (``quadstep`` took it out of the
     environment so that mujoco could be imported; see quadstep/__init__.py)."""
-    import quadstep
-
     if quadstep._bad_mujoco_gl is not None:
         bad = quadstep._bad_mujoco_gl
         why = (
@@ -320,7 +321,6 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{path}: write .mp4 or .gif")
-    from quadstep import atomic
 
     tmp = atomic.temporary(path, keep_suffix=True)  # ffmpeg picks the container by the suffix
     try:
@@ -335,8 +335,6 @@ def write(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
 def _encode(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     suffix = path.suffix.lower()
     if suffix == ".gif":
-        from PIL import Image
-
         images = [Image.fromarray(f).quantize(colors=128, dither=Image.Dither.NONE) for f in frames]
         if not images:
             raise ValueError("no frames to write")
@@ -351,7 +349,6 @@ def _encode(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
         return path
     if suffix != ".mp4":
         raise ValueError(f"{path}: write .mp4 or .gif")
-    import imageio.v2 as imageio
 
     writer = imageio.get_writer(
         os.fspath(path),
@@ -426,8 +423,6 @@ def _even(x: float) -> int:
 
 def read_frames(path: str | Path) -> np.ndarray:
     """Decode a video written by ``write`` into (n, H, W, 3) uint8 (for checks and notebooks)."""
-    import imageio.v3 as iio
-
     path = Path(path)
     if path.suffix.lower() == ".gif":
         return np.stack([f[..., :3] for f in iio.imiter(path)])

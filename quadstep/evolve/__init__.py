@@ -1,0 +1,2 @@
+"""Evolution: the GAs (``strategies``), the compiled generation (``generation``) and R runs'
+generations vmapped (``sweep``)."""
