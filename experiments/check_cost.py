@@ -1,6 +1,6 @@
 """Side by side: the stop's native validation of one block's candidates, all validation
-starts at once (``ga.check_first_starts=0``, the default) against the first 8 starts first
-and the rest only for the candidates that can still pass (``ga.check_first_starts=8``).
+starts at once (``ga.check_first_starts=0``) against the first 8 starts first and the rest
+only for the candidates that can still pass (``ga.check_first_starts=8``, the default).
 
 For each run directory: the champion candidates of its newest checkpoint (the best-so-far
 and the last generation's best ``ga.champion_candidates``: a late check) and 1 + that many

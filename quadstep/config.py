@@ -96,6 +96,10 @@ INT_MAX = 2**31 - 1
 """The largest value of an integer field: counts (population, generations, starts,
 steps) are int32 inside the compiled code, and MuJoCo's options are C ints."""
 
+FLOAT32_MAX = 3.4028234663852886e38
+"""The largest finite float32: a float field's value must stay within it (the compiled
+generation and MJX compute in float32, where a larger one is infinity)."""
+
 _SHOW = 60
 """Characters of a value that a message shows (a pasted megabyte stays one short line)."""
 
@@ -116,7 +120,7 @@ def _kind(key: str) -> type:
 
 def check_value(key: str, value: Any, kind: type | None = None) -> None:
     """Raise ConfigError unless value is of the field's type (an int for a float field is
-    fine) and usable: a float finite, an int within +-INT_MAX.
+    fine) and usable: a float finite and within float32's range, an int within +-INT_MAX.
 
     No float field can take NaN or +-inf: every one is a length, a time, an angle, a
     weight or a rate that the physics, the controller or the video computes with
@@ -135,6 +139,11 @@ def check_value(key: str, value: Any, kind: type | None = None) -> None:
         raise ConfigError(f"{key}={_show(value)}: expected {_KIND.get(kind, kind.__name__)}")
     if kind is float and not math.isfinite(value):
         raise ConfigError(f"{key}={_show(value)}: must be a finite number (not NaN or infinity)")
+    if kind is float and abs(value) > FLOAT32_MAX:
+        raise ConfigError(
+            f"{key}={_show(value)}: beyond float32's range (+-{FLOAT32_MAX:.4g}), which the engines "
+            "compute in; give a smaller number"
+        )
     if kind is int and not -INT_MAX - 1 <= value <= INT_MAX:
         raise ConfigError(
             f"{key}={_show(value)}: out of range; an integer field must be within +-{INT_MAX} (2**31 - 1)"

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import os
 import platform
+import resource
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +36,22 @@ def cpu_count() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return os.cpu_count() or 1
+
+
+def memory_bytes() -> int:
+    """The memory this process may use (bytes): the machine's, or less where a cgroup's
+    ``memory.max`` or an address-space limit (``ulimit -v``) says so."""
+    limits = [os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")]
+    try:
+        text = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if text.isdigit():
+            limits.append(int(text))
+    except OSError:  # no cgroup v2 here
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        limits.append(soft)
+    return min(limits)
 
 
 def cpu_model() -> str:
@@ -103,7 +121,10 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
     compiling it again."""
     import jax
 
-    path = default_cache_dir() if path is None else str(path)
+    global _CACHE_OFF
+    default = path is None
+    path = default_cache_dir() if default else str(path)
+    _CACHE_OFF = not path
     if not path:
         return
 
@@ -116,6 +137,14 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
         Path(path).mkdir(parents=True, exist_ok=True)
         atomic.check_can_write(Path(path))
     except OSError as e:
+        if default:  # a read-only home: run without the cache rather than not at all
+            _CACHE_OFF = True
+            warnings.warn(
+                f"the compilation cache's default directory {path} cannot be written ({e.strerror or e}): "
+                "compiling without a cache (set QUADSTEP_CACHE_DIR or --cache-dir to keep one)",
+                stacklevel=2,
+            )
+            return
         raise DeviceError(
             f"cache_dir={path}: cannot be used for the compilation cache ({e.strerror or e}); "
             "choose another, or cache_dir='' to compile without it"
@@ -126,7 +155,16 @@ def enable_compilation_cache(path: str | Path | None = None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
+_CACHE_OFF = False
+
+
+def compilation_cache_off() -> bool:
+    """Whether ``enable_compilation_cache`` turned every disk cache off (``cache_dir=''``, or a
+    default directory that cannot be written): the native engine then compiles in memory too."""
+    return _CACHE_OFF
+
+
 def default_cache_dir() -> str:
-    """$QUADSTEP_CACHE_DIR, or quadstep/jax under $XDG_CACHE_HOME (default ~/.cache)."""
+    """$QUADSTEP_CACHE_DIR, or $XDG_CACHE_HOME/quadstep/jax ($XDG_CACHE_HOME defaults to ~/.cache)."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return os.environ.get("QUADSTEP_CACHE_DIR", str(Path(base) / "quadstep" / "jax"))

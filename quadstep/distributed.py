@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import socket
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from quadstep.errors import DeviceError, QuadstepError, RunError
@@ -35,6 +37,8 @@ from quadstep.errors import DeviceError, QuadstepError, RunError
 HEARTBEAT_S = 1.0
 """Seconds between a process's heartbeats."""
 PEER_LOST_EXIT = 3
+JOIN_FACTOR = 5
+"""A run's processes must all have joined within this many peer timeouts."""
 """Exit code of a process stopped because another process of its run was lost."""
 _PREFIX = "quadstep/"
 
@@ -48,14 +52,21 @@ class Cluster:
       process_id: this process's index, 0 .. num_processes - 1 (0 writes the run directory).
       coordinator: HOST:PORT of process 0's coordination service (every process gives the same).
       timeout_s: seconds without a peer's heartbeat after which this process stops.
-      init_timeout_s: seconds to wait for every process to join.
+      init_timeout_s: seconds to wait for every process to join (default: ``JOIN_FACTOR`` x
+        timeout_s).
     """
 
     num_processes: int | None = None
     process_id: int | None = None
     coordinator: str | None = None
     timeout_s: float = 20.0
-    init_timeout_s: float = 300.0
+    init_timeout_s: float | None = None
+
+    @property
+    def join_timeout_s(self) -> float:
+        """Seconds to wait for every process to join: ``init_timeout_s``, by default
+        ``JOIN_FACTOR`` x ``timeout_s``."""
+        return JOIN_FACTOR * self.timeout_s if self.init_timeout_s is None else self.init_timeout_s
 
     @staticmethod
     def detect(timeout_s: float = 20.0) -> Cluster | None:
@@ -128,14 +139,20 @@ def initialize(cluster: Cluster | None = None, detect: bool = False) -> bool:
     if cluster.coordinator is not None:
         _reach(cluster)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # JAX aborts with a stack trace when the others do not join in time: this timer speaks first
+    wait = cluster.join_timeout_s
+    guard = threading.Timer(wait, _not_joined, args=(cluster, wait))
+    guard.daemon = True
+    guard.start()
     jax.distributed.initialize(
         cluster.coordinator,
         cluster.num_processes,
         cluster.process_id,
-        initialization_timeout=int(cluster.init_timeout_s),
-        # JAX aborts with a stack trace when it misses heartbeats: let the watchdog speak first
+        initialization_timeout=int(wait + 30),
+        # likewise when it misses heartbeats: let the watchdog speak first
         heartbeat_timeout_seconds=int(3 * cluster.timeout_s + 30),
     )
+    guard.cancel()
     # a jit without inputs (mjx.make_data) would place its output on process 0's device
     jax.config.update("jax_default_device", jax.local_devices()[0])
     _state["cluster"] = cluster
@@ -146,10 +163,26 @@ def initialize(cluster: Cluster | None = None, detect: bool = False) -> bool:
     return True
 
 
+def note_run_dir(out: str | Path) -> None:
+    """The run directory, for the resume command a lost peer's message gives."""
+    _state["out"] = str(out)
+
+
+def _not_joined(cluster: Cluster, wait: float) -> None:
+    print(
+        f"error: the run's {cluster.num_processes} processes did not all join within {wait:.0f} s "
+        f"(--peer-timeout x {JOIN_FACTOR}); start every process, each with its own --process-id and "
+        f"the same --coordinator {cluster.coordinator or ''}".rstrip(),
+        file=sys.stderr,
+        flush=True,
+    )
+    os._exit(PEER_LOST_EXIT)
+
+
 def _reach(cluster: Cluster) -> None:
     """RunError, in one line, for what would otherwise end in JAX's abort and stack trace: a
     coordinator host that does not resolve, process 0's port taken on its host, or (any other
-    process) no coordinator answering within ``init_timeout_s``."""
+    process) no coordinator answering within ``join_timeout_s``."""
     host, _, port = cluster.coordinator.rpartition(":")
     host, port = host.strip("[]"), int(port)
     try:
@@ -167,7 +200,7 @@ def _reach(cluster: Cluster) -> None:
                     f"host is taken ({e.strerror}); give every process a free port"
                 ) from None
         return
-    deadline = time.monotonic() + cluster.init_timeout_s
+    deadline = time.monotonic() + cluster.join_timeout_s
     while True:
         try:
             socket.create_connection((host, port), timeout=2).close()
@@ -176,7 +209,7 @@ def _reach(cluster: Cluster) -> None:
             if time.monotonic() > deadline:
                 raise RunError(
                     f"process {cluster.process_id}: no coordinator answered at {cluster.coordinator} "
-                    f"within {cluster.init_timeout_s:g} s; start process 0 with the same coordinator, "
+                    f"within {cluster.join_timeout_s:g} s; start process 0 with the same coordinator, "
                     "on the host it names"
                 ) from None
             time.sleep(0.5)
@@ -373,7 +406,7 @@ class Watchdog:
             return
         print(
             f"error: {why}; process {self.me} stops too (nothing is half-written); once every process "
-            "can run, start them all again with --resume RUN_DIR",
+            f"can run, start them all again with --resume {shlex.quote(_state.get('out', 'RUN_DIR'))}",
             file=sys.stderr,
             flush=True,
         )

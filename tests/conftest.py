@@ -60,6 +60,17 @@ def _compilation_cache(cache_dir):
     devices.enable_compilation_cache(cache_dir)
 
 
+@pytest.fixture(autouse=True)
+def _cache_back_on(cache_dir):
+    """A command line run in this process with ``--cache-dir ''`` turns every disk cache off
+    for the process: the next test gets the session's cache back."""
+    yield
+    from quadstep import devices
+
+    if devices.compilation_cache_off():
+        devices.enable_compilation_cache(cache_dir)
+
+
 @pytest.fixture(scope="session")
 def tiny_cfg():
     from quadstep import config

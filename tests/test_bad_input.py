@@ -208,7 +208,14 @@ NEW_CASES = [
     (["--set", "world.step_height_ratio=5e-324"], ["world.step_height_ratio=5e-324 makes a step 0 m high"]),
     (["--set", "world.step_height_ratio=1e-6"], ["world.step_height_ratio=1e-06 makes a step 2e-07 m high"]),
     (["--set", "world.goal_y=2"], ["world.goal_y=2.0 must lie on the step: |goal_y| < step_width / 2 = 1.5"]),
-    (["--set", "world.step_depth=1e300"], ["world.step_depth=1e+300 is too far", "within 1000 m"]),
+    (["--set", "world.step_depth=1e30"], ["world.step_depth=1e+30 is too far", "within 1000 m"]),
+    # 6. finite numbers that overflow the engines' float32
+    (["--set", "rollout.yaw_noise_deg=1e308"], ["rollout.yaw_noise_deg=1e+308: beyond float32's range"]),
+    (["--set", "world.step_depth=-1e300"], ["world.step_depth=-1e+300: beyond float32's range"]),
+    (["--set", "ga.mutation_std=3.5e38"], ["ga.mutation_std=3.5e+38: beyond float32's range"]),
+    # 7. a block longer than memory holds, start sets too large for it
+    (["--set", "ga.champion_starts=100000000"], ["needs about", "ga.champion_starts"]),
+    (["--set", "success.heldout_starts=100000000"], ["needs about", "success.heldout_starts"]),
     (["--set", "world.mjcf={files}/nogoal/scene.xml"], ["the MJCF has no site named 'goal'"]),
 ]
 CASES += NEW_CASES

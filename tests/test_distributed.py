@@ -112,7 +112,7 @@ def test_a_killed_process_stops_the_other_and_the_run_resumes_as_one_process_mak
     assert rc == distributed.PEER_LOST_EXIT, err
     assert time.monotonic() - killed < 4 + 20, "stopped within the heartbeat timeout (and start-up of checks)"
     errors = [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and "process 1 of 2" in errors[0] and "--resume" in errors[0], err
+    assert len(errors) == 1 and "process 1 of 2" in errors[0] and f"--resume {out}" in errors[0], err
     assert not list(out.rglob("*.tmp*")), "nothing half-written"
     assert not (out / "summary.json").exists()
 

@@ -253,13 +253,13 @@ def test_the_memory_check_counts_the_batch_the_engine_runs_at_once(engine, cfg, 
     turn, each checked by its own setup)."""
     from types import SimpleNamespace
 
-    from quadstep.runs import lifecycle, sweeping
+    from quadstep.runs import memory, sweeping
 
     def one_run_fits(c, world, eng):
         if c.ga.population > cfg.ga.population:
             raise RunError(f"ga.population={c.ga.population}: too big")
 
-    monkeypatch.setattr(lifecycle, "check_memory", one_run_fits)
+    monkeypatch.setattr(memory, "check_memory", one_run_fits)
     setups = [SimpleNamespace(cfg=cfg, world=tiny_world, evolver=SimpleNamespace(engine=engine))] * 3
     if engine == "native":
         sweeping._check_memory(setups)

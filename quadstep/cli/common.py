@@ -209,8 +209,8 @@ def run_main(
     """A command's ``main``: ``stop_on_signals()`` first (a SIGTERM while jax imports stops
     cleanly too), then ``body(argv)``'s exit code.  A stop prints ``interrupted`` and returns
     ``stop_code()``; an OSError no layer below turned into an error line (a full disk while
-    writing the plots or the video) prints ``io_error(e, io_hint)`` and returns 1; anything
-    else is a bug and raises."""
+    writing the plots or the video) prints ``io_error(e, io_hint)`` and returns 1, as running
+    out of memory does, with what to lower; anything else is a bug and raises."""
     stop_on_signals()
     try:
         return body(argv)
@@ -220,6 +220,13 @@ def run_main(
             return stop_code()
         if isinstance(e, OSError):
             return io_error(e, io_hint)
+        if isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e)[:200]:
+            print(
+                f"error: out of memory ({one_line(str(e)) or 'MemoryError'}); lower ga.population, "
+                f"rollout.n_starts or the start sets{'; ' + io_hint if io_hint else ''}",
+                file=sys.stderr,
+            )
+            return 1
         raise
 
 

@@ -127,11 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--peer-timeout", type=float, default=distributed.Cluster.timeout_s, metavar="S",
-        help="stop when another process sends no heartbeat for S seconds (default %(default)s)",
+        help="stop when another process sends no heartbeat for S seconds, and when the processes have "
+        f"not all joined within {distributed.JOIN_FACTOR} x S (default %(default)s)",
     )  # fmt: skip
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (a resume keeps it)")
     p.add_argument(
-        "--no-video", action="store_true", help="skip best.mp4, the video of the best individual at the end"
+        "--no-video",
+        action="store_true",
+        help="skip best.mp4, the video of the best individual at the end (a resume keeps it)",
     )
     p.add_argument(
         "-q",
@@ -253,12 +256,16 @@ def _main(argv: list[str] | None) -> int:
         cfg, seed, out = _plan(args)
         _cli.enable_cache(args)
         main = not joined or distributed.is_main()
+        plots, video = not args.no_plots, not args.no_video
+        if args.resume:  # a resume keeps what the run began without
+            began = rundir.read_meta(out).get("argv", []) if (out / rundir.RUN).is_file() else []
+            plots, video = plots and "--no-plots" not in began, video and "--no-video" not in began
         tb = None if args.tensorboard is None or not main else (args.tensorboard or out / rundir.TENSORBOARD)
         with progress.Reporter("quiet" if args.quiet or not main else "auto", tensorboard=tb) as report:
             report(config_mod.describe(cfg))
             training.train(
                 cfg, seed, out, overwrite=args.overwrite, resume=bool(args.resume),
-                checkpoint_every=args.checkpoint_every, plots=not args.no_plots, video=not args.no_video,
+                checkpoint_every=args.checkpoint_every, plots=plots, video=video,
                 n_devices=args.devices or None, log=report,
                 argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
                 started=started, cluster=cluster,

@@ -343,11 +343,12 @@ def leaf_offset(lay: _Layout, field: str) -> int:
     return int(lay.offsets[before])
 
 
-def _sources(world: World, cfg: Config) -> tuple[dict[str, str], dict[str, np.ndarray], str]:
+def _sources(world: World, cfg: Config, cache: bool) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """Each generated kernel's module source (its ``_rows`` loop beside it, for a host
-    kernel), each kernel's constants, and the callback's module source without its imports
-    (``_callback_source``): a module per kernel, so that one whose source a config does not
-    change (the step's, for another terrain kind) keeps its compiled code in numba's cache."""
+    kernel) and the callback's module ("control", last: it imports "step" and "contact"),
+    and each kernel's constants: a module per kernel, so that one whose source a config does
+    not change (the step's, for another terrain kind) keeps its compiled code in numba's
+    cache (``cache``: numba keeps one beside each module's file)."""
     spec = _spec(world, cfg)
     n = spec.row.size
     kernels = {
@@ -374,8 +375,10 @@ def _sources(world: World, cfg: Config) -> tuple[dict[str, str], dict[str, np.nd
         at_step=leaf_offset(spec.row, "step"), hit_bytes=8 * leaf_offset(spec.row, "hit"),
         **off._asdict(), **con._asdict(),
     )  # fmt: skip
-    sources = {name: codegen.module_source([k], loop) for name, (k, loop) in kernels.items()}
-    return sources, consts, callback
+    sources = {name: codegen.module_source([k], loop, cache) for name, (k, loop) in kernels.items()}
+    imports = "".join(f"from {codegen.source_name(sources[n])} import {n}\n" for n in ("step", "contact"))
+    sources["control"] = codegen.module_source([], imports + callback, cache)  # last: it imports those
+    return sources, consts
 
 
 class Kernels(NamedTuple):
@@ -404,17 +407,18 @@ def build(world: World, cfg: Config) -> Kernels:
 
 def _build(world: World, cfg: Config, sections: dict) -> Kernels:
     directory = codegen.kernel_dir()
+    if directory is None:  # nowhere to keep them: compiled in memory, every process
+        sources, consts = _sources(world, cfg, cache=False)
+        modules = {name: codegen.load_source(src) for name, src in sources.items()}
+        return _kernels(modules, consts, world, cfg)
     what = json.dumps(
         [sections, trace_cache.model_digest(world.model), trace_cache.environment()], sort_keys=True
     )
     index = directory / "index" / f"{hashlib.sha256(what.encode()).hexdigest()[:32]}.json"
     entry = _read_index(index)
     if entry is None:
-        sources, consts, callback = _sources(world, cfg)
+        sources, consts = _sources(world, cfg, cache=True)
         files = {name: codegen.write(src, directory).name for name, src in sources.items()}
-        imports = "".join(f"from {codegen.module_name(directory / f)} import {name}\n" for name, f in files.items()
-                          if name in ("step", "contact"))  # fmt: skip
-        files["control"] = codegen.write(codegen.module_source([], imports + callback), directory).name
         # float.hex: exact, and JSON (the constants hold infinities)
         entry = {"files": files, "consts": {k: [float.hex(x) for x in v] for k, v in consts.items()}}
         try:
@@ -423,6 +427,11 @@ def _build(world: World, cfg: Config, sections: dict) -> Kernels:
         except OSError:
             pass  # only the next process's trace is lost
     modules = {name: codegen.load(directory / f) for name, f in entry["files"].items()}  # the callback's last
+    consts = {k: np.array([float.fromhex(x) for x in v], np.float64) for k, v in entry["consts"].items()}
+    return _kernels(modules, consts, world, cfg)
+
+
+def _kernels(modules: dict[str, Any], consts: dict[str, np.ndarray], world: World, cfg: Config) -> Kernels:
     names = {name: getattr(m, name) for name, m in modules.items()}
     names.update(
         {
@@ -431,8 +440,8 @@ def _build(world: World, cfg: Config, sections: dict) -> Kernels:
             if hasattr(m, f"{name}_rows")
         }
     )
-    consts = {k: np.array([float.fromhex(x) for x in v], np.float64) for k, v in entry["consts"].items()}
-    return Kernels(SimpleNamespace(**names), consts, _spec(world, cfg))
+    return Kernels(SimpleNamespace(**names), {k: np.asarray(v, np.float64) for k, v in consts.items()},
+                   _spec(world, cfg))  # fmt: skip
 
 
 def _read_index(path: Path) -> dict | None:

@@ -259,7 +259,7 @@ class Evolver:
 
             return jax.lax.cond(es.generation < n_total, lambda e: generation(mx, e), skip, es)
 
-        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
+        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.block)
         if self.replicated is not None:
             # the state leaves as it came (replicated), so the next call needs no other compile
             # and the metrics too: every process reads them (``quadstep.distributed``)

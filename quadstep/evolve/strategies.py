@@ -53,7 +53,7 @@ class GAConfig:
       starts, in both engines, that stops the run; >= ``success.rate`` (0.875: 28 of 32
       starts; at the judgement's 26 of 32 two of ten seeds stopped with gaits that then
       failed it, and replayed on traced runs 28 / 28 was the fastest rule without a false
-      stop: ``docs/strategies.md``).
+      stop: ``docs/strategies.md``, "The stop rule: 28 of 32, twice").
     confirm_starts: a candidate that reaches ``stop_rate`` from the validation starts
       stops the run only if it reaches it again from this many confirmation starts
       (their own key): the best of many candidates on one set of starts is a winner's
@@ -67,13 +67,13 @@ class GAConfig:
       start at once, bit for bit (each episode's arithmetic is its own), and the check is
       cheaper where most candidates fail the first starts: seed 112 of the unseen seeds
       re-run with it checked in 32 s against 76 s, the same 135 generations
-      (``docs/strategies.md``).
+      (``docs/strategies.md``, "The staged check").
     """
 
     strategy: str = "averaging_ga"
     # 64 genomes and 180 generations (the budget of 128 x 90): on the unseen seeds 211-219
     # it reached a validated gait on 9 of 9 in a median 262 s, 128 on 8 of 9 in 540 s
-    # (docs/strategies.md, "population_64 beside the default")
+    # (docs/strategies.md, "The answer")
     population: int = 64
     generations: int = 180
     elites: int = 8
@@ -88,6 +88,12 @@ class GAConfig:
     stop_rate: float = 0.875
     confirm_starts: int = 32
     check_first_starts: int = 8
+
+    @property
+    def block(self) -> int:
+        """Generations one compiled call scans: ``generations_per_call``, at most the run's
+        ``generations`` (a longer block would only compute generations the run skips)."""
+        return max(1, min(self.generations_per_call, self.generations))
 
 
 @struct.dataclass

@@ -136,7 +136,7 @@ class SweepEvolver:
 
             return jax.lax.cond(go.any(), step, skip, es)
 
-        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.generations_per_call)
+        es, m = jax.lax.scan(one, es, None, length=self.cfg.ga.block)
         if self.replicated is not None:
             es = jax.lax.with_sharding_constraint(es, self.replicated)
         return es, m

@@ -204,7 +204,7 @@ class Trajectory(NamedTuple):
     active (T,) the episode is still running; foot_pos (T, 4, 3);
     contact_floor, contact_step (T, 4) feet touching the floor / the step;
     qpos (T, nq) the full MuJoCo state's positions (free joint then joints: what
-    ``quadstep.video`` renders).
+    ``quadstep.viz.video`` renders).
     """
 
     pos: jax.Array

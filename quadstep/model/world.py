@@ -318,6 +318,8 @@ def load(cfg: WorldConfig | None = None, *, nuserdata: int = 0) -> World:
     spec = _spec(mjcf_path(cfg))
     try:
         base = spec.compile()
+    except MemoryError:
+        raise
     except Exception as e:
         raise WorldError(f"MJCF file {mjcf_path(cfg)} does not compile: {e}") from None
     leg_b = _leg_b_length(base)
@@ -353,6 +355,8 @@ def load(cfg: WorldConfig | None = None, *, nuserdata: int = 0) -> World:
                 j.limited = mujoco.mjtLimited.mjLIMITED_FALSE
     try:
         model = spec.compile()
+    except MemoryError:
+        raise
     except Exception as e:  # MuJoCo's ValueError, e.g. a size it cannot use
         raise WorldError(
             f"MJCF file {mjcf_path(cfg)} does not compile with this world config "

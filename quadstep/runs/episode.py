@@ -10,8 +10,8 @@ episode with what it means (``figures``, ``report``) and how to look at it
 
 from __future__ import annotations
 
-import dataclasses
 import functools
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,11 +20,12 @@ from typing import TYPE_CHECKING, Any
 import jax
 import numpy as np
 
+from quadstep import config as config_mod
 from quadstep import constants, engines
-from quadstep.errors import RunError
+from quadstep.errors import ConfigError, RunError
 from quadstep.model import rollout, success, terrain
 from quadstep.model import world as world_mod
-from quadstep.runs import rundir
+from quadstep.runs import memory, rundir
 from quadstep.viz import plots, video
 
 if TYPE_CHECKING:
@@ -188,13 +189,13 @@ def run_episode(
     """
     if engine not in engines.NAMES:
         raise RunError(f"engine={engine!r}: choose one of {', '.join(engines.NAMES)}")
+    if starts not in constants.EPISODE_STARTS:
+        raise RunError(f"starts={starts!r}: choose one of {', '.join(constants.EPISODE_STARTS)}")
+    if isinstance(start, bool) or not isinstance(start, int | np.integer):
+        raise RunError(f"start={start!r}: give the start's index, an integer")
     g, source = run.genome_of(genome)
     if seconds is not None:
-        if not seconds > 0:
-            raise RunError(f"seconds={seconds}: must be > 0")
-        run = run.with_config(dataclasses.replace(
-            run.cfg, rollout=dataclasses.replace(run.cfg.rollout, episode_seconds=seconds)
-        ))  # fmt: skip
+        run = run.with_config(_with_seconds(run, seconds))
     all_starts = starts_of(run, starts)
     n = int(all_starts.qpos.shape[0])
     if not 0 <= start < n:
@@ -209,6 +210,22 @@ def run_episode(
         run, g, source, engine, starts, start,
         jax.tree.map(first, ev.summary), jax.tree.map(first, ev.trajectory), run.dt, took, drawn,
     )  # fmt: skip
+
+
+def _with_seconds(run: Run, seconds: Any) -> Any:
+    """The run's config with episodes of ``seconds``; RunError unless that is a length of
+    episode this machine can record."""
+    if isinstance(seconds, bool) or not isinstance(seconds, int | float | np.number):
+        raise RunError(f"seconds={seconds!r}: give the episode's length in seconds, a number")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise RunError(f"seconds={seconds}: must be a finite number > 0")
+    try:
+        cfg = config_mod.replace(run.cfg, {"rollout.episode_seconds": float(seconds)})
+        config_mod.validate(cfg)
+    except ConfigError as e:
+        raise RunError(f"seconds={seconds}: {e}") from None
+    memory.check_recording(cfg, run.world, f"seconds={seconds}")
+    return cfg
 
 
 def report_text(fig: dict[str, Any]) -> str:

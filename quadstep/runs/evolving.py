@@ -18,7 +18,7 @@ import numpy as np
 from quadstep import __version__, distributed
 from quadstep.errors import Interrupted
 from quadstep.model import rollout
-from quadstep.runs import lifecycle, progress, rundir, until_success
+from quadstep.runs import lifecycle, memory, progress, rundir, until_success
 from quadstep.runs.lifecycle import Setup, Start
 
 
@@ -31,14 +31,15 @@ def run(s: Setup, start: Start, held: contextlib.ExitStack, resume: bool, plots:
     to_go = at < s.cfg.ga.generations and not start.stopped
     block = _compile(s, mx, state, total, start, log) if to_go else None
     main = distributed.is_main()
-    if main:
-        lifecycle.begin(s, start, held)
-    if block is None:
-        done = "it had stopped at success" if start.stopped else "every generation is done"
-        log(f"resumed at generation {at}: {done}; finishing the run")
-        history, run_s = start.history, 0.0
-    else:
-        state, history, run_s = _evolve(s, start, mx, state, block, log)
+    with lifecycle.replacing([s.out] if main else []):
+        if main:
+            lifecycle.begin(s, start, held)
+        if block is None:
+            done = "it had stopped at success" if start.stopped else "every generation is done"
+            log(f"resumed at generation {at}: {done}; finishing the run")
+            history, run_s = start.history, 0.0
+        else:
+            state, history, run_s = _evolve(s, start, mx, state, block, log)
     if main:
         lifecycle.finish(s, start.meta, state, start.metrics, history, run_s, resume, plots, video, log)
 
@@ -47,8 +48,13 @@ def _compile(s: Setup, mx: Any, state: Any, total: Any, start: Start, log: progr
     """The compiled block of generations (the persistent cache has it after a first run)."""
     cfg = s.cfg
     t0 = time.perf_counter()
-    log(f"compiling {cfg.ga.generations_per_call} generations as one call (cached for these shapes)...")
+    if cfg.ga.generations_per_call > cfg.ga.block:
+        log(
+            f"ga.generations_per_call={cfg.ga.generations_per_call} is longer than the run: blocks of {cfg.ga.block}"
+        )
+    log(f"compiling {cfg.ga.block} generations as one call (cached for these shapes)...")
     block = s.evolver.block.lower(mx, state, total).compile()
+    memory.check_compiled(block, "the block of generations")  # before anything is written
     start.meta["compile_s"] = round(time.perf_counter() - t0, 2)
     at = int(state.generation)
     resumed = (

@@ -15,7 +15,6 @@ first moment it exists to the end.  What each file holds: ``quadstep.runs.rundir
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import threading
 import time
@@ -25,18 +24,17 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import mujoco
 import numpy as np
 from jax.experimental import multihost_utils
 
-from quadstep import _mjx, devices, distributed, engines
 from quadstep import config as config_mod
 from quadstep import constants as C
+from quadstep import devices, distributed, engines
 from quadstep.errors import QuadstepError, RunError
 from quadstep.evolve import generation as evolve
 from quadstep.model import rollout
 from quadstep.model import world as world_mod
-from quadstep.runs import champion, checkpoint, judgement, progress, rundir, until_success
+from quadstep.runs import champion, checkpoint, judgement, memory, progress, rundir, until_success
 
 
 @dataclass
@@ -59,13 +57,16 @@ class Setup:
 
 
 def setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started: float) -> Setup:
+    if not isinstance(cfg, config_mod.Config):
+        raise RunError(f"cfg={cfg!r:.60}: give a quadstep Config (quadstep.default_config(), or config.load)")
     config_mod.validate(cfg)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= C.SEED_MAX:
         raise RunError(f"seed={seed!r}: a seed is an integer from 0 to {C.SEED_MAX} (2**32 - 1)")
-    if checkpoint_every is not None and checkpoint_every < 1:
-        raise RunError(f"checkpoint_every={checkpoint_every}: must be >= 1 (generations)")
-    if keep < 1:
-        raise RunError(f"keep_checkpoints={keep}: must be >= 1")
+    for name, n in (("checkpoint_every", checkpoint_every), ("keep_checkpoints", keep)):
+        if n is None and name == "checkpoint_every":
+            continue
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise RunError(f"{name}={n!r}: must be >= 1 (an integer)")
     world = world_mod.load(cfg.world)  # before touching out: a bad MJCF writes nothing
     engine = engines.resolve(cfg.rollout.engine)
     batch, replicated = evolve.shardings(engine, n_devices)
@@ -80,9 +81,9 @@ def setup(cfg, seed: int, out: Path, n_devices, checkpoint_every, keep, started:
             f"population x starts = {episodes} episodes do not split over {n_dev} devices; "
             f"make it a multiple of {n_dev} (or pass n_devices=1)"
         )
-    check_memory(cfg, world, engine)
+    memory.check_memory(cfg, world, engine)
     evolver = evolve.Evolver(world, cfg, seed, sharding=batch, replicated=replicated, engine=engine)
-    every = checkpoint_every or cfg.ga.generations_per_call
+    every = checkpoint_every or cfg.ga.block
     return Setup(
         cfg, seed, out, world, evolver, batch, replicated, n_dev, every, keep,
         config_mod.to_dict(cfg), rundir.versions(), started,
@@ -108,35 +109,6 @@ class Start:
     history: list = field(default_factory=list, repr=False)
 
 
-def check_memory(cfg, world, engine: str) -> None:
-    """RunError if the compiled generation cannot fit in this machine's memory (an estimate:
-    every episode's physics state a few times over, and the population's genomes), before
-    anything is allocated or written."""
-    if engine == "native":  # a state row and the bound outputs per episode, float64
-        m = world.model
-        full = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        per_episode = 8 * (mujoco.mj_stateSize(m, full) + m.nsensordata + 3 * m.nsite + m.nu)
-    else:
-        data = _mjx.make_data(world.model)
-        per_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
-    episodes = cfg.ga.population * cfg.rollout.n_starts
-    need = EPISODE_COPIES * per_episode * episodes + GENOME_COPIES * 4 * cfg.ga.population * cfg.ann.n_genes
-    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if need > 0.8 * have:
-        raise RunError(
-            f"ga.population={cfg.ga.population} x rollout.n_starts={cfg.rollout.n_starts} = {episodes} "
-            f"episodes: the generation needs about {need / 2**30:.1f} GiB of memory, this machine has "
-            f"{have / 2**30:.1f} GiB; lower ga.population or rollout.n_starts"
-        )
-
-
-EPISODE_COPIES = 8
-"""Copies of an episode's ``mjx.Data`` a compiled generation holds at once (the scan's carry in
-and out, the step's temporaries, the unstable-step select): for the memory estimate."""
-GENOME_COPIES = 8
-"""Copies of the population's genomes (strategy state, asked, parents, children): likewise."""
-
-
 def now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
@@ -151,7 +123,8 @@ def plan(s: Setup, resume: bool, overwrite: bool, argv: list[str], log: progress
 
 
 def _plan_here(s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> Start:
-
+    if s.out.is_dir() and rundir.restore(s.out):
+        log(f"{s.out}: put back the run that a replacing run (overwrite) had set aside before it failed")
     if resume:
         return _resume(s, fresh, argv, log)
     rundir.check_target(s.out, overwrite)
@@ -211,12 +184,27 @@ def begin(s: Setup, start: Start, held: contextlib.ExitStack) -> None:
             rundir.write_config(s.out, s.cfg_dict)
     else:
         rundir.check_target(s.out, start.overwrite)  # again, now that the directory is ours
-        rundir.clear(s.out)
+        rundir.set_aside(s.out)  # a replaced run waits there until the new one's first block is done
         # run.json (with the seed) before config.json: a directory with a config.json can be resumed
         rundir.write_meta(s.out, start.meta)
         rundir.write_config(s.out, s.cfg_dict)
     rundir.write_metrics(s.out, start.metrics)
     rundir.write_meta(s.out, start.meta)
+
+
+@contextlib.contextmanager
+def replacing(outs: list[Path]) -> Iterator[None]:
+    """Around ``begin`` and the first block: if anything fails (an error, a signal, running out
+    of memory) before a run's first block is done, the run that ``begin`` set aside in its
+    directory is put back as it was.  (A process killed outright leaves it aside; the next
+    command on the directory puts it back: ``_plan_here``.)"""
+    try:
+        yield
+    except BaseException:
+        for out in outs:
+            with contextlib.suppress(OSError):  # then the next command puts it back
+                rundir.restore(out)
+        raise
 
 
 def _resume(s: Setup, fresh, argv: list[str], log: progress.Reporter) -> Start:
@@ -346,7 +334,7 @@ class Progress:
         """Append the block's rows (metrics.csv, the history of best-so-far genomes);
         validation: the block's validation success rate (its last row), if checked."""
         cfg = self.s.cfg
-        self.n = n = min(cfg.ga.generations_per_call, cfg.ga.generations - int(m.generation[0]))
+        self.n = n = min(cfg.ga.block, cfg.ga.generations - int(m.generation[0]))
         per_gen = wall / n
         self.gen_walls.append(per_gen)
         elapsed = self.elapsed_before + time.time() - self.s.started
@@ -406,6 +394,8 @@ class Progress:
         succeeded = bool(cfg.ga.until_success and until_success.reached(cfg, rate))
         signum = signalled()
         self.save(state, force=bool(signum) or succeeded)
+        if self.writes:  # the first block is done: a run this one replaced goes for good
+            rundir.drop_aside(self.s.out)
         self.report(log)
         if succeeded:
             sets = f"{cfg.ga.champion_starts} validation" + (

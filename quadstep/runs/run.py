@@ -120,10 +120,16 @@ class Run:
             return self.best.genome, str(self.dir / rundir.BEST)
         if isinstance(genome, str | Path):
             return rundir.read_genome(genome, n), str(genome)
+        if not isinstance(genome, np.ndarray | list | tuple) and not hasattr(genome, "__array__"):
+            raise RunError(f"genome={genome!r}: give a genome file (.npz or .npy) or an array of {n} floats")
         g = np.asarray(genome)
-        if g.shape != (n,) or not np.isfinite(g).all():
+        if (
+            g.shape != (n,)
+            or not np.issubdtype(g.dtype, np.number)
+            or np.issubdtype(g.dtype, np.complexfloating)
+        ):
             raise RunError(f"genome: an array of {n} finite floats, not {g.shape} {g.dtype}")
-        return g.astype(np.float32), "array"
+        return rundir.finite_genome(g, "genome"), "array"
 
     def heldout(self, engine: str = "mjx", genome: str | Path | np.ndarray | None = None) -> Evaluation:
         """The champion (or ``genome``) from every held-out start of the seed
@@ -137,7 +143,9 @@ class Run:
         """Judge the finished run as the paper's reproduction does (``judgement.judge``):
         success from the held-out starts in MJX (and native MuJoCo), the first successful
         generation, the climbing order, the front/hind joint-2 ratio."""
-        return judgement.judge(self, native)
+        if not isinstance(native, bool | np.bool_):
+            raise RunError(f"native={native!r}: give True (judge in native MuJoCo too) or False")
+        return judgement.judge(self, bool(native))
 
     def episode(
         self,

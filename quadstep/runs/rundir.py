@@ -28,6 +28,7 @@ import io
 import json
 import math
 import os
+import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +39,7 @@ import numpy as np
 from quadstep import atomic
 from quadstep import config as config_mod
 from quadstep import versions as versions_mod
+from quadstep.constants import SEED_MAX
 from quadstep.errors import RunError
 from quadstep.runs import checkpoint
 
@@ -195,6 +197,75 @@ def owned(out: Path) -> list[Path]:
     return list(dict.fromkeys(paths))
 
 
+ASIDE = ".replaced"
+"""Where ``--overwrite`` keeps the run it replaces until the new run has finished its first
+block of generations (``set_aside``, ``restore``, ``drop_aside``)."""
+
+
+def _episode_dirs(out: Path) -> list[Path]:
+    """The evaluate command's ``eval-*/`` directories of the run in out."""
+    return sorted(d for d in out.glob("eval-*") if d.is_dir() and (d / "episode.json").is_file())
+
+
+def set_aside(out: Path) -> list[Path]:
+    """Move the run in out (``owned``, its ``eval-*/`` episodes) into ``out/.replaced/``,
+    byte for byte, so that a new run can be written in out and the old one put back
+    (``restore``) if the new one fails before its first block is done.  Returns what moved."""
+    aside = out / ASIDE
+    if aside.exists():
+        raise RunError(f"{aside} already holds a replaced run; run the command again to put it back first")
+    moved = [*owned(out), *_episode_dirs(out)]
+    remove_temporaries(out)
+    if not moved:
+        return []
+    aside.mkdir()
+    (aside / _MOVING).touch()  # until every file has moved: nothing in out is the new run's
+    for d in DIRS:
+        (aside / d).mkdir()
+    for p in moved:
+        os.replace(p, aside / p.relative_to(out))
+    for d in (*(aside / d for d in DIRS), *(out / d for d in DIRS)):
+        with contextlib.suppress(OSError):  # not empty: kept
+            d.rmdir()
+    (aside / _MOVING).unlink()
+    atomic.fsync_dir(out)
+    return moved
+
+
+_MOVING, _RESTORING = ".moving", ".restoring"
+"""Markers in ``ASIDE`` that make a move that was cut off safe to finish: while either is
+there, out holds no file of the new run, so ``restore`` only moves files back."""
+
+
+def restore(out: Path) -> bool:
+    """Put back the run ``set_aside`` kept, removing what the new run wrote since; False if
+    there is none.  Safe to run again after it was cut off at any point."""
+    aside = out / ASIDE
+    if not aside.is_dir():
+        return False
+    if not ((aside / _MOVING).exists() or (aside / _RESTORING).exists()):
+        clear(out)  # the failed run's files
+        for d in _episode_dirs(out):  # and its episodes, if any
+            shutil.rmtree(d)
+        (aside / _RESTORING).touch()
+    for entry in sorted(aside.iterdir()):
+        if entry.name in DIRS:
+            (out / entry.name).mkdir(exist_ok=True)
+            for f in sorted(entry.iterdir()):
+                os.replace(f, out / entry.name / f.name)
+        elif entry.name not in (_MOVING, _RESTORING):  # a file, or an eval-*/ directory moved whole
+            os.replace(entry, out / entry.name)
+    shutil.rmtree(aside)
+    atomic.fsync_dir(out)
+    return True
+
+
+def drop_aside(out: Path) -> None:
+    """The new run has finished its first block: the replaced run goes for good."""
+    with contextlib.suppress(FileNotFoundError):
+        shutil.rmtree(out / ASIDE)
+
+
 def clear(out: Path) -> list[Path]:
     """Remove what a run wrote in out (``owned``), and the checkpoints/ and tensorboard/
     directories if that leaves them empty; a user's own files stay.  Returns what went."""
@@ -250,11 +321,16 @@ def read_meta(out: Path) -> dict[str, Any]:
     """run.json as a dict; RunError if it is missing or unreadable."""
     try:
         meta = json.loads((out / RUN).read_text())
-        int(meta["seed"])
+        seed = meta["seed"]
     except FileNotFoundError:
         raise RunError(f"{out}: no {RUN} (the run's seed): the run never started") from None
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise RunError(f"{out}/{RUN} is unreadable ({e}); start the run again with overwrite=True") from None
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise RunError(
+            f"{out}/{RUN} is damaged: its seed {seed!r} is not an integer from 0 to {SEED_MAX}; "
+            "start the run again with overwrite=True"
+        )
     return meta
 
 
@@ -369,7 +445,7 @@ def read_genome(path: str | Path, n_genes: int) -> np.ndarray:
     if not path.is_file():
         raise RunError(f"genome={path}: no such file")
     try:
-        if path.suffix == ".npz":
+        if path.suffix.lower() == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 if "genome" not in z:
                     raise RunError(f"genome={path}: no array named 'genome' in it (has {', '.join(z)})")
@@ -385,16 +461,32 @@ def read_genome(path: str | Path, n_genes: int) -> np.ndarray:
             f"genome={path}: has shape {g.shape} ({g.dtype}); this run's network needs {n_genes} floats "
             "(was it saved with another ann.hidden?)"
         )
-    if not np.isfinite(g).all():
-        raise RunError(f"genome={path}: holds non-finite numbers")
-    return g.astype(np.float32)
+    return finite_genome(g, f"genome={path}")
+
+
+def finite_genome(g: np.ndarray, what: str) -> np.ndarray:
+    """g as float32 (G,); RunError if a weight is not finite there (NaN, infinity, or beyond
+    float32's range, which the engines compute in)."""
+    with np.errstate(over="ignore"):
+        g32 = np.asarray(g).astype(np.float32)
+    if not np.isfinite(g32).all():
+        raise RunError(
+            f"{what}: holds weights that are not finite float32 numbers (NaN, inf or beyond 3.4e38)"
+        )
+    return g32
 
 
 def read_best(out: Path, n_genes: int) -> Best | None:
     """best.npz, or None when the run has not written it yet."""
     if not (out / BEST).is_file():
         return None
-    genome = read_genome(out / BEST, n_genes)
+    try:
+        genome = read_genome(out / BEST, n_genes)
+    except RunError as e:  # the run's own file, not a genome= the caller gave
+        raise RunError(
+            str(e).replace(f"genome={out / BEST}", f"{out / BEST} (the run's champion)", 1)
+            + "; the run directory is damaged or mixed: start the run again with overwrite=True"
+        ) from None
     with np.load(out / BEST, allow_pickle=False) as z:
         get = lambda k, d: z[k].item() if k in z else d  # noqa: E731
         return Best(

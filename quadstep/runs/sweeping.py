@@ -39,7 +39,7 @@ from quadstep import engines
 from quadstep.errors import ConfigError, Interrupted, RunError
 from quadstep.evolve import strategies
 from quadstep.evolve import sweep as core_sweep
-from quadstep.runs import checkpoint, lifecycle, progress, rundir, until_success
+from quadstep.runs import checkpoint, lifecycle, memory, progress, rundir, until_success
 from quadstep.runs.run import load
 
 if TYPE_CHECKING:
@@ -102,16 +102,16 @@ def sweep(
         if not 0 <= compact <= 1:  # NaN too
             raise RunError(f"compact={compact}: give a fraction of the runs, 0 (never) to 1")
         cfgs, seeds, outs = _runs(cfgs, seeds, outs)
-        setups = [
-            lifecycle.setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
-            for c, s, o in zip(cfgs, seeds, outs, strict=True)
-        ]
-        _check_memory(setups)
         argv = sys.argv if argv is None else argv
         with contextlib.ExitStack() as held:
-            for s in setups:
-                if s.out.is_dir():
-                    held.enter_context(rundir.lock(s.out))
+            for o in outs:  # before the compile: a second writer waits for nothing
+                if Path(o).is_dir():
+                    held.enter_context(rundir.lock(o))
+            setups = [
+                lifecycle.setup(c, s, o, n_devices, checkpoint_every, keep_checkpoints, started)
+                for c, s, o in zip(cfgs, seeds, outs, strict=True)
+            ]
+            _check_memory(setups)
             logs = [_run_log(reporter, s) for s in setups]
             starts = [
                 lifecycle.plan(s, resume, overwrite, argv, lg) for s, lg in zip(setups, logs, strict=True)
@@ -165,14 +165,14 @@ def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
 
 
 def _check_memory(setups: list) -> None:
-    """RunError if the sweep's batch would not fit (``lifecycle.check_memory``): MJX runs the
+    """RunError if the sweep's batch would not fit (``memory.check_memory``): MJX runs the
     R x P x K episodes as one batch; the native engine runs each run's P x K in turn, which
     each run's own setup has checked."""
     s, r = setups[0], len(setups)
     if r == 1 or s.evolver.engine == "native":
         return
     try:
-        lifecycle.check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),
+        memory.check_memory(config_mod.replace(s.cfg, {"ga.population": r * s.cfg.ga.population}),
                                s.world, s.evolver.engine)  # fmt: skip
     except RunError as e:
         raise RunError(
@@ -197,7 +197,7 @@ def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) ->
             for st, start in zip(states, starts, strict=True)]  # fmt: skip
     batch = None
     if any(live):
-        reporter(f"compiling {cfg.ga.generations_per_call} generations of {len(setups)} runs as one call...")
+        reporter(f"compiling {cfg.ga.block} generations of {len(setups)} runs as one call...")
         runs = list(range(len(setups)))
         if 0 < compact and sum(live) <= compact * len(runs):  # a resumed sweep: the live runs alone
             runs = [r for r in runs if live[r]]
@@ -206,15 +206,16 @@ def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) ->
             f"sweep of {len(setups)} runs: population {cfg.ga.population} x {cfg.rollout.n_starts} starts "
             f"each, compiled in {batch.compile_s:.1f} s -> {', '.join(str(s.out) for s in setups)}"
         )
-    for i, (s, start) in enumerate(zip(setups, starts, strict=True)):
-        if batch is not None:
-            start.meta["compile_s"] = batch.compile_s
-        start.meta["sweep"] = {"runs": len(setups), "index": i, "outs": [str(x.out) for x in setups]}
-        lifecycle.begin(s, start, held)
     histories = [st.history for st in starts]
     run_s = 0.0
-    if batch is not None:
-        states, histories, run_s = _evolve(setups, starts, logs, batch, states, compact, reporter)
+    with lifecycle.replacing([s.out for s in setups]):
+        for i, (s, start) in enumerate(zip(setups, starts, strict=True)):
+            if batch is not None:
+                start.meta["compile_s"] = batch.compile_s
+            start.meta["sweep"] = {"runs": len(setups), "index": i, "outs": [str(x.out) for x in setups]}
+            lifecycle.begin(s, start, held)
+        if batch is not None:
+            states, histories, run_s = _evolve(setups, starts, logs, batch, states, compact, reporter)
     shared = None
     for i, (s, start, lg) in enumerate(zip(setups, starts, logs, strict=True)):
         if batch is None:
@@ -246,6 +247,7 @@ class _Batch:
         self.block = self.ev.block.lower(
             mx, self.state, self.ev.keys, self.ev.params, self.live, self.total
         ).compile()
+        memory.check_compiled(self.block, f"the block of {len(runs)} runs")
         self.compile_s = round(time.perf_counter() - t0, 2)
 
     def step(self) -> Any:

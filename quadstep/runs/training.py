@@ -7,6 +7,7 @@ compiles its block of generations, begins the run, evolves it block by block and
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -80,17 +81,21 @@ def train(
         log = "quiet"
     own_reporter = isinstance(log, str)
     reporter = progress.Reporter(log) if isinstance(log, str) else progress.as_reporter(log)
-    out = Path(out) if out is not None else Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     try:
-        setup = lifecycle.setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints, started)
-        try:
-            distributed.agree(_agreement(setup, resume, overwrite))
-        except RunError:
-            distributed.finished()  # every process refuses alike: none is lost to the others
-            raise
+        for name, flag in (("overwrite", overwrite), ("resume", resume), ("plots", plots), ("video", video)):
+            if not isinstance(flag, bool):
+                raise RunError(f"{name}={flag!r}: give True or False")
+        out = _out(out, seed)
+        distributed.note_run_dir(out)
         with contextlib.ExitStack() as held:
-            if main and out.is_dir():  # held for the run's life; a new directory is locked once made
-                held.enter_context(rundir.lock(out))
+            if main and out.is_dir():  # held for the run's life (a new directory: once made), from
+                held.enter_context(rundir.lock(out))  # before the compile: a second writer waits for nothing
+            setup = lifecycle.setup(cfg, seed, out, n_devices, checkpoint_every, keep_checkpoints, started)
+            try:
+                distributed.agree(_agreement(setup, resume, overwrite))
+            except RunError:
+                distributed.finished()  # every process refuses alike: none is lost to the others
+                raise
             start = lifecycle.plan(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
             if not start.finished:
                 evolving.run(setup, start, held, resume, plots, video, reporter)
@@ -106,6 +111,15 @@ def train(
             reporter.close()
     distributed.finished()
     return load(out) if main or (out / rundir.RUN).is_file() else None
+
+
+def _out(out: Any, seed: Any) -> Path:
+    """The run directory: ``out``, or runs/seed<SEED>-<time>; RunError if out is no path."""
+    if out is None:
+        return Path(f"runs/seed{seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if isinstance(out, bytes) or not isinstance(out, str | os.PathLike):
+        raise RunError(f"out={out!r}: give the run directory as a path (a str or pathlib.Path)")
+    return Path(out)
 
 
 def _agreement(s: Setup, resume: bool, overwrite: bool) -> dict[str, Any]:

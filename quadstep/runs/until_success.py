@@ -21,7 +21,8 @@ Why each stage:
   passed the first, measures it with less of that bias.  Both sets ask ``ga.stop_rate``
   (28 of 32), above the judgement's 26: a gait whose true rate is near 80 % passes a set
   of 32 starts about half the time, and at 26 / 26 two of the study's ten seeds stopped
-  with such a gait (``docs/strategies.md``, with the replay of other rules on traced runs).
+  with such a gait (``docs/strategies.md``, "The stop rule: 28 of 32, twice", with the
+  replay of other rules on traced runs).
 
 - The first validation starts (``ga.check_first_starts``, 8 by default): a candidate
   that has failed more of them than ``ga.stop_rate`` allows of all the validation starts

@@ -41,6 +41,7 @@ import numpy as np
 
 from quadstep import atomic
 from quadstep import config as config_mod
+from quadstep import constants as C
 from quadstep.errors import Interrupted, QuadstepError, RunError
 from quadstep.runs import checkpoint, progress, rundir, sweeping, training
 from quadstep.runs.judgement import COLUMNS, WALL, fmt, fmt_share, judge, recorded_wall
@@ -53,22 +54,32 @@ if TYPE_CHECKING:
     from quadstep.model.world import World
 
 
+MAX_SEEDS = 100_000
+"""The most seeds one command takes (a run each: far more than a machine trains)."""
+
+
 def parse_seeds(text: str) -> list[int]:
-    """'0-9' -> 0..9, '1,4,7' -> [1, 4, 7]; RunError for anything else."""
-    seeds: list[int] = []
+    """'0-9' -> 0..9, '1,4,7' -> [1, 4, 7]; RunError for anything else, for a seed outside
+    0..2**32 - 1, and for more than ``MAX_SEEDS`` seeds (checked before the list is built)."""
+    parts: list[tuple[int, int]] = []
     try:
         for part in text.split(","):
             part = part.strip()
             if "-" in part:
                 a, b = part.split("-", 1)
-                seeds.extend(range(int(a), int(b) + 1))
+                parts.append((int(a), int(b)))
             elif part:
-                seeds.append(int(part))
+                parts.append((int(part), int(part)))
     except ValueError:
-        seeds = []
-    if not seeds:
+        parts = []
+    if not parts or any(a > b for a, b in parts):
         raise RunError(f"seeds={text!r}: give e.g. 0-9 or 1,4,7")
-    return seeds
+    if any(a < 0 or b > C.SEED_MAX for a, b in parts):
+        raise RunError(f"seeds={text!r}: a seed is an integer from 0 to {C.SEED_MAX} (2**32 - 1)")
+    n = sum(b - a + 1 for a, b in parts)
+    if n > MAX_SEEDS:
+        raise RunError(f"seeds={text!r}: {n} seeds, a run each; give at most {MAX_SEEDS}")
+    return [s for a, b in parts for s in range(a, b + 1)]
 
 
 PLANS = ("train", "keep", "extend", "resume")

@@ -18,7 +18,8 @@ each engine, answers every rule at once:
   that candidate's held-out success; a rule that never stops falls back to the run's end.
 
 The held-out starts are looked at here only to score rules; a rule chosen by looking at
-these seeds is then judged on seeds it never saw (``docs/strategies.md``).
+these seeds is then judged on seeds it never saw (``docs/strategies.md``, "The stop rule:
+28 of 32, twice").
 """
 
 from __future__ import annotations
