@@ -269,10 +269,11 @@ ADDED_LATER = {
     "ga.until_success": False,
     "ga.confirm_starts": 0,
     "ga.check_first_starts": 0,
+    "success.robust_starts": 0,
 }
 """Fields added after runs were first saved, with the value that means what a run's
 config.json without them ran (every generation; no confirmation starts; every validation
-start at once): ``load_saved`` fills them in."""
+start at once; no larger held-out set): ``load_saved`` fills them in."""
 
 REMOVED = {
     "rollout.native_controller": "the native engine runs the model's step in MuJoCo's threads for every "

@@ -29,6 +29,8 @@ TINY = {
     # here): 8 rather than 32, a quarter of the analysis batch, in every tiny run
     "ga.champion_starts": 8,
     "ga.confirm_starts": 8,
+    # the larger held-out set compiles an MJX batch of its own: tests/test_success.py's
+    "success.robust_starts": 0,
 }
 """The tiny runs' settings (with a population of 8): tiny_cfg and the CLI tests' runs share
 them, so the session's compilation cache compiles each of their programs once."""

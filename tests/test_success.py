@@ -47,3 +47,20 @@ def test_episode_success_keeps_the_leading_shape():
     s = type("S", (), {f: np.ones(shape, bool) for f in ("reached", "crossed")})
     s.fallen = s.unstable = np.zeros(shape, bool)
     assert success.episode_success(s).shape == shape and success.episode_success(s).all()
+
+
+def test_the_larger_held_out_set_is_its_own_starts_judged_in_both_engines(tiny_run):
+    """``success.robust_starts``: starts of their own (not the held-out ones), the champion
+    run from them in MJX and natively (the figures summary.json and the reproduction's table show)."""
+    import quadstep as qs
+    from quadstep.model import rollout
+    from quadstep.runs import judgement
+
+    run = qs.load(tiny_run[0])
+    cfg = run.cfg.replace(**{"success.robust_starts": 4})
+    robust = rollout.run_starts(run.world, cfg, run.seed, "robust")
+    held = rollout.run_starts(run.world, cfg, run.seed, "heldout")
+    assert robust.qpos.shape[0] == 4 and not np.allclose(robust.qpos, held.qpos)
+    fig = judgement.robust_figures(run.world, cfg, run.seed, run.best_genome)
+    assert fig["starts"] == 4 and 0 <= fig["success_mjx"] <= 1 and 0 <= fig["success_native"] <= 1
+    assert fig["succeeded"] == (min(fig["success_mjx"], fig["success_native"]) >= cfg.success.rate)

@@ -32,7 +32,7 @@ def make(
     name = resolve(cfg.rollout.engine if name is None else name)
     starts = starts or mjx.default_starts(cfg)
     if name == "mjx":
-        return mjx.MJXEngine(world, cfg, population, starts, record=True if record else None)
+        return mjx.MJXEngine(world, cfg, population, starts, record=record)
     if name == "native":
         return native.NativeEngine(world, cfg, population, starts, record=record, nthread=nthread)
     raise ValueError(f"engine {name!r}: choose one of {', '.join(NAMES)}")

@@ -165,7 +165,7 @@ def generation_keys(keys: Keys, generation: int | jax.Array) -> tuple[jax.Array,
     return k_ask, k_starts, k_tell
 
 
-START_SETS = ("training", "heldout", "validation", "confirmation")
+START_SETS = ("training", "heldout", "validation", "confirmation", "robust")
 """The start sets of a run, each from its own key: "training" (a generation's
 ``rollout.n_starts``), "heldout" (``success.heldout_starts``, the judgement's),
 "validation" (``ga.champion_starts``, the champion's choice and the stop at success),
@@ -192,6 +192,8 @@ def run_starts(
         return sample_starts(world, cfg, keys.validation, cfg.ga.champion_starts)
     if which == "confirmation":
         return sample_starts(world, cfg, jax.random.fold_in(keys.validation, 1), cfg.ga.confirm_starts)
+    if which == "robust":  # the larger held-out set: a key of its own, beside the held-out one
+        return sample_starts(world, cfg, jax.random.fold_in(keys.heldout, 1), cfg.success.robust_starts)
     raise ValueError(f"start set {which!r}: choose one of {', '.join(START_SETS)}")
 
 

@@ -27,10 +27,14 @@ class SuccessConfig:
     """Attributes:
     heldout_starts: starts the held-out judgement uses.
     rate: fraction of them that must succeed.
+    robust_starts: starts of the larger held-out set (a key of its own), on which every
+      run's champion is judged in both engines as well (0: none).  Out of 32 starts a
+      verdict moves by several when the gait is near the bar; out of 128, by about half as much.
     """
 
     heldout_starts: int = 32
     rate: float = 0.8
+    robust_starts: int = 128
 
 
 def episode_success(summary: Any) -> np.ndarray:

@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from quadstep.engines.base import Engine, Evaluation
     from quadstep.engines.mjx import MJXEngine
     from quadstep.model.rollout import Start
+    from quadstep.model.world import World
     from quadstep.runs.run import Run
 
 
@@ -77,6 +78,8 @@ def final_evaluation(
         },
         "heldout": heldout_figures(held, cfg.success.rate),
     }
+    if cfg.success.robust_starts:
+        summary["robust"] = robust_figures(world, cfg, seed, best.genome)
     pick = int(np.argmax(held.success)) if held.success.any() else 0
     if metrics:
         _plots(an, held, pick, metrics, out)
@@ -122,6 +125,24 @@ def heldout_figures(held: Evaluation, rate: float) -> dict[str, Any]:
     }
 
 
+def robust_figures(world: World, cfg: Config, seed: int, genome: np.ndarray) -> dict[str, Any]:
+    """summary.json's "robust": the genome from the ``success.robust_starts`` starts of the
+    larger held-out set, in MJX and in native MuJoCo (summaries only); "succeeded" when both
+    reach ``success.rate``."""
+    starts = rollout.run_starts(world, cfg, seed, "robust")
+    n = cfg.success.robust_starts
+    rates = {
+        name: float(engines.make(world, cfg, 1, n, name=name).evaluate(genome, starts).success.mean())
+        for name in engines.NAMES
+    }
+    return {
+        "starts": n,
+        "success_mjx": rates["mjx"],
+        "success_native": rates["native"],
+        "succeeded": bool(min(rates.values()) >= cfg.success.rate),
+    }
+
+
 def _plots(an: MJXEngine, held: Evaluation, pick: int, metrics: Sequence[dict], out: Path) -> None:
     """fitness.png, fitness_spread.png, path.png (every held-out start), joint2.png (start ``pick``)."""
     world, cfg, ok, t = an.world, an.cfg, held.success, held.trajectory
@@ -161,6 +182,8 @@ COLUMNS = (
     ("success_mjx", "success (MJX, held-out)"),
     ("success_native", "success (native MuJoCo)"),
     ("succeeded", "≥ success.rate"),
+    ("robust_mjx", "success (MJX, larger held-out set)"),
+    ("robust_native", "success (native, larger held-out set)"),
     ("first_success_generation", "first success (generation)"),
     ("time_to_success_s", "stopped at success (s)"),
     ("median_final_distance_m", "final distance (m, median)"),
@@ -220,6 +243,12 @@ def judge(run: Run, native: bool = True) -> Judgement:
     }
     if native:
         row["success_native"] = float(run.engine("native").evaluate(run.best_genome, starts).success.mean())
+    row.update(robust_mjx=None, robust_native=None)
+    if run.cfg.success.robust_starts:
+        saved = (run.summary or {}).get("robust")
+        if not (saved and saved.get("starts") == run.cfg.success.robust_starts):
+            saved = robust_figures(run.world, run.cfg, run.seed, run.best_genome)
+        row.update(robust_mjx=saved["success_mjx"], robust_native=saved["success_native"])
     row["first_success_generation"] = first_success_generation(run, an, starts)
     orders = [o for o, good in zip(held.climb_orders(), ok, strict=True) if good]
     row.update(climb_order="", paper_order_share=None, front_hind_j2_ratio=None)

@@ -52,6 +52,7 @@ def memory_needs(cfg: Any, world: Any, engine: str) -> dict[str, int]:
         "block": cfg.ga.block * (4 * G + 8 * P + 512),
         "recording": starts * (EPISODE_COPIES * mjx_episode + recording_bytes(cfg, world)),
         "check": candidates * max(cfg.ga.champion_starts, cfg.ga.confirm_starts) * native_episode,
+        "robust": cfg.success.robust_starts * EPISODE_COPIES * mjx_episode,
     }
 
 
@@ -59,7 +60,7 @@ def check_memory(cfg: Any, world: Any, engine: str) -> None:
     """RunError if a run of cfg cannot fit in this machine's memory (``memory_needs``),
     before anything is allocated or written; the message names the sizes to lower."""
     need = memory_needs(cfg, world, engine)
-    total = need["generation"] + need["block"] + max(need["recording"], need["check"])
+    total = need["generation"] + need["block"] + max(need["recording"], need["check"], need["robust"])
     have = devices.memory_bytes()
     if total <= 0.8 * have:
         return
@@ -69,6 +70,7 @@ def check_memory(cfg: Any, world: Any, engine: str) -> None:
         "block": f"ga.generations_per_call={cfg.ga.generations_per_call}",
         "recording": f"the largest start set ({mjx_engine.default_starts(cfg)} starts of "
         f"success.heldout_starts, ga.champion_starts, ga.confirm_starts) x {rollout.n_steps(cfg)} steps",
+        "robust": f"success.robust_starts={cfg.success.robust_starts}",
         "check": f"(1 + ga.champion_candidates) x ga.champion_starts or ga.confirm_starts "
         f"= {(1 + cfg.ga.champion_candidates) * max(cfg.ga.champion_starts, cfg.ga.confirm_starts)} episodes",
     }

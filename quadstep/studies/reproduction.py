@@ -247,7 +247,7 @@ def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
             w.writerow({c: r.get(c) for c, _ in COLUMNS})
     heads = [f"≥ {cfg.success.rate:.0%}" if c == "succeeded" else h for c, h in COLUMNS]
     lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(COLUMNS)]
-    shares = ("success_mjx", "success_native", "paper_order_share")
+    shares = ("success_mjx", "success_native", "robust_mjx", "robust_native", "paper_order_share")
     for r in rows:
         cells = [fmt_share(r.get(c)) if c in shares else fmt(r.get(c)) for c, _ in COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
@@ -262,6 +262,13 @@ def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
         f"Median wall time per seed: {np.median(walls):.0f} s; "
         + (f"median first-success generation: {np.median(firsts):.0f}." if firsts else "no seed succeeded."),
     ]
+    robust = [r for r in rows if r.get("robust_mjx") is not None]
+    if robust:
+        both = sum(min(r["robust_mjx"], r["robust_native"]) >= cfg.success.rate for r in robust)
+        lines.append(
+            f"On the larger held-out set ({cfg.success.robust_starts} starts of their own): {both} of "
+            f"{len(robust)} succeed in both engines; worst {min(min(r['robust_mjx'], r['robust_native']) for r in robust):.0%}."
+        )
     if stops:
         lines.append(
             f"{len(stops)} of {len(rows)} runs stopped at a validated success (ga.until_success): median "
