@@ -94,9 +94,11 @@ def _port() -> int:
 def test_a_lone_process_whose_peers_never_start_stops_with_one_line(tmp_path, cache_dir):
     args = ["--num-processes", "2", "--process-id", "0", "--coordinator", f"127.0.0.1:{_port()}"]
     t0 = time.monotonic()
-    p = run_cli("train", [*TINY_TRAIN, *args, "--peer-timeout", "3", "--out", str(tmp_path / "r")], cache_dir)
+    p = run_cli(
+        "train", [*TINY_TRAIN, *args, "--peer-timeout", "2.1", "--out", str(tmp_path / "r")], cache_dir
+    )
     line = _one_error(p, distributed.PEER_LOST_EXIT)
-    assert "did not all join within 15 s" in line and "--coordinator 127.0.0.1:" in line
+    assert "did not all join within 10 s" in line and "--coordinator 127.0.0.1:" in line
     assert time.monotonic() - t0 < 120
     assert not (tmp_path / "r").exists()
 

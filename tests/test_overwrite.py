@@ -8,9 +8,10 @@ import shutil
 from pathlib import Path
 
 import pytest
-from conftest import TINY, TINY_TRAIN, run_cli
+from conftest import TINY, TINY_TRAIN
 
 import quadstep as qs
+from quadstep.cli import train  # the command line under test
 from quadstep.runs import checkpoint, lifecycle, rundir
 
 
@@ -120,7 +121,7 @@ def test_a_new_run_that_fails_at_any_step_before_its_first_block_leaves_the_old_
     assert _snapshot(out) == before, f"the old run changed after a failure at {step}"
 
 
-def test_a_new_run_killed_outright_is_undone_by_the_next_command(old_run, tmp_path, cache_dir):
+def test_a_new_run_killed_outright_is_undone_by_the_next_command(old_run, tmp_path, capsys):
     """What a kill -9 between the set-aside and the first block leaves (the old run aside, the
     new run's first files), and what the next command makes of it."""
     src, before = old_run
@@ -128,7 +129,9 @@ def test_a_new_run_killed_outright_is_undone_by_the_next_command(old_run, tmp_pa
     shutil.copytree(src, out)
     rundir.set_aside(out)
     _new_run_writes(out)
-    p = run_cli("train", [*TINY_TRAIN, "--no-video", "--no-plots", "--out", str(out)], cache_dir)
-    assert p.returncode == 2 and "put back the run" in p.stdout + p.stderr, p.stdout + p.stderr
-    assert "already holds a run" in p.stderr
+    capsys.readouterr()
+    rc = train.main([*TINY_TRAIN, "--no-video", "--no-plots", "--out", str(out)])
+    got = capsys.readouterr()
+    assert rc == 2 and "put back the run" in got.out, got
+    assert "already holds a run" in got.err
     assert _snapshot(out) == before

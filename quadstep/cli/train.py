@@ -38,6 +38,7 @@ FLAGS = {
     "process_id": "--process-id",
     "coordinator": "--coordinator",
     "timeout_s": "--peer-timeout",
+    "init_from": "--init-from",
 }
 """train()'s arguments as this command's flags (for its error messages)."""
 
@@ -102,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue the run in RUN_DIR from its newest checkpoint (its own config and seed); "
         "with --generations N, extend it to N generations; with --no-until-success (or another "
         "ga.stop_rate), continue a run that stopped at success",
+    )
+    p.add_argument(
+        "--init-from",
+        metavar="RUN_DIR",
+        default=None,
+        help="a new run that begins from another run's last population (or its champion): a "
+        "warm start on a new world or config with the same network (ann)",
     )
     p.add_argument(
         "--checkpoint-every",
@@ -266,7 +274,7 @@ def _main(argv: list[str] | None) -> int:
             training.train(
                 cfg, seed, out, overwrite=args.overwrite, resume=bool(args.resume),
                 checkpoint_every=args.checkpoint_every, plots=plots, video=video,
-                n_devices=args.devices or None, log=report,
+                n_devices=args.devices or None, log=report, init=args.init_from,
                 argv=["python", "-m", "quadstep.train", *(sys.argv[1:] if argv is None else argv)],
                 started=started, cluster=cluster,
             )  # fmt: skip

@@ -151,6 +151,7 @@ class Evolver:
         self.evaluate, self.native = engines.generation(world, cfg, self.engine, sharding)
         self.block = jax.jit(self._block)
         self._init_jit = jax.jit(self._init)  # one call, not dozens of op-by-op compiles
+        self._init_from_jit = jax.jit(self._init_from)
 
     def mesh_devices(self) -> list[Any]:
         """The devices the generation is split over, in mesh order ([] for one device)."""
@@ -168,21 +169,39 @@ class Evolver:
             mx = jax.device_get(mx)
         return jax.device_put(mx, self.replicated)
 
-    def init(self) -> EvolveState:
+    def init(self, start: Any = None) -> EvolveState:
         """Generation 0's state: the prior sample (its first genome the prior mean), the
-        strategy initialised on it."""
-        return self._init_jit()
+        strategy initialised on it; or, for a warm start (``quadstep.runs.warm``), from
+        ``start``: a population (P, G), or one genome (G,) that a population-based strategy
+        takes with P - 1 copies of it mutated by ``ga.mutation_std`` and an ES as its mean."""
+        if start is None:
+            return self._init_jit()
+        return self._init_from_jit(jnp.asarray(start, jnp.float32))
 
     def _init(self) -> EvolveState:
         cfg = self.cfg
         k_sample, k_state = jax.random.split(self.keys.init)
         genomes = ann.sample(cfg.ann, k_sample, cfg.ga.population)
         genomes = genomes.at[0].set(ann.prior_mean(cfg.ann))
+        return self._initial(k_state, genomes, ann.prior_mean(cfg.ann))
+
+    def _init_from(self, start: jax.Array) -> EvolveState:
+        cfg = self.cfg
+        k_sample, k_state = jax.random.split(self.keys.init)
+        if start.ndim == 2:
+            return self._initial(k_state, start, start[0])
+        noise = cfg.ga.mutation_std * jax.random.normal(k_sample, (cfg.ga.population, cfg.ann.n_genes))
+        genomes = (start[None] + noise).at[0].set(start)
+        return self._initial(k_state, genomes, start)
+
+    def _initial(self, k_state: jax.Array, genomes: jax.Array, mean: jax.Array) -> EvolveState:
+        """The strategy initialised on genomes (P, G) (population-based) or mean (G,) (an ES)."""
+        cfg = self.cfg
         if self.population_based:
             inf = jnp.full((cfg.ga.population,), jnp.inf)
             sstate = self.strategy.init(k_state, genomes, inf, self.params)
         else:
-            sstate = self.strategy.init(k_state, ann.prior_mean(cfg.ann), self.params)
+            sstate = self.strategy.init(k_state, mean, self.params)
         es = EvolveState(
             strategy=sstate,
             generation=jnp.array(0, jnp.int32),

@@ -34,7 +34,7 @@ from quadstep.errors import QuadstepError, RunError
 from quadstep.evolve import generation as evolve
 from quadstep.model import rollout
 from quadstep.model import world as world_mod
-from quadstep.runs import champion, checkpoint, judgement, memory, progress, rundir, until_success
+from quadstep.runs import champion, checkpoint, judgement, memory, progress, rundir, until_success, warm
 
 
 @dataclass
@@ -104,6 +104,7 @@ class Start:
     stopped: bool = False
     fresh: Any = field(default=None, repr=False)
     overwrite: bool = False
+    init: Any = field(default=None, repr=False)  # a warm start's ``warm.Init``
     config_changed: bool = False
     metrics: list = field(default_factory=list, repr=False)
     history: list = field(default_factory=list, repr=False)
@@ -113,20 +114,31 @@ def now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
-def plan(s: Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter) -> Start:
+def plan(
+    s: Setup, resume: bool, overwrite: bool, argv: list[str], log: progress.Reporter, init: Any = None
+) -> Start:
     """What the run starts from, read and checked without writing anything: a fresh run
-    directory, or the run to resume in it (a multi-process run: ``_shared_start``)."""
+    directory (warm-started from the run ``init``, if given: ``quadstep.runs.warm``), or the
+    run to resume in it (a multi-process run: ``_shared_start``)."""
     fresh = s.evolver.init()
     if distributed.process_count() > 1:
-        return _shared_start(s, fresh, resume, overwrite, argv, log)
-    return _plan_here(s, fresh, resume, overwrite, argv, log)
+        return _shared_start(s, fresh, resume, overwrite, argv, log, init)
+    return _plan_here(s, fresh, resume, overwrite, argv, log, init)
 
 
-def _plan_here(s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> Start:
+def _plan_here(
+    s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log, init: Any = None
+) -> Start:
     if s.out.is_dir() and rundir.restore(s.out):
         log(f"{s.out}: put back the run that a replacing run (overwrite) had set aside before it failed")
     if resume:
+        if init is not None:
+            raise RunError(f"init_from={init}: a resume continues from its own checkpoints; drop init_from")
         return _resume(s, fresh, argv, log)
+    warm_start = None
+    if init is not None:
+        warm_start = warm.read(init, s.cfg, s.evolver.population_based)
+        fresh = s.evolver.init(warm_start.genomes)
     rundir.check_target(s.out, overwrite)
     devs = s.evolver.mesh_devices() or jax.local_devices()[:1]
     meta = {
@@ -140,17 +152,22 @@ def _plan_here(s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], 
         "started": now(),
         "episode_steps": rollout.n_steps(s.cfg),
     }
-    return Start(meta, fresh=fresh, overwrite=overwrite)
+    if warm_start is not None:
+        meta["init_from"] = warm_start.record
+        log(f"warm start: generation 0 from the {warm_start.record['from']} of {warm_start.record['run']}")
+    return Start(meta, fresh=fresh, overwrite=overwrite, init=warm_start)
 
 
-def _shared_start(s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log) -> Start:
+def _shared_start(
+    s: Setup, fresh, resume: bool, overwrite: bool, argv: list[str], log, init: Any = None
+) -> Start:
     """A multi-process run's start: process 0 plans it (reading ``out`` as one process would)
     and the others take its verdict and its state; they never read or write ``out``."""
     layout = distributed.layout()
     start, error = None, None
     if distributed.is_main():
         try:
-            start = _plan_here(s, fresh, resume, overwrite, argv, log)
+            start = _plan_here(s, fresh, resume, overwrite, argv, log, init)
             start.meta["processes"] = layout
         except QuadstepError as e:
             error = e
@@ -185,6 +202,8 @@ def begin(s: Setup, start: Start, held: contextlib.ExitStack) -> None:
     else:
         rundir.check_target(s.out, start.overwrite)  # again, now that the directory is ours
         rundir.set_aside(s.out)  # a replaced run waits there until the new one's first block is done
+        if start.init is not None:  # before run.json: a resume reads it
+            rundir.write_init(s.out, start.init.genomes)
         # run.json (with the seed) before config.json: a directory with a config.json can be resumed
         rundir.write_meta(s.out, start.meta)
         rundir.write_config(s.out, s.cfg_dict)
@@ -209,6 +228,8 @@ def replacing(outs: list[Path]) -> Iterator[None]:
 
 def _resume(s: Setup, fresh, argv: list[str], log: progress.Reporter) -> Start:
     saved = rundir.open_run(s.out)
+    if "init_from" in saved.meta:  # a warm start's generation 0, as it began
+        fresh = s.evolver.init(rundir.read_init(s.out, s.cfg.ann.n_genes))
     # rollout.engine is compared as resolved, below: "auto" and the engine it stands for agree
     ignore = (*config_mod.RESUMABLE, "rollout.engine")
     was_cfg = config_mod.to_dict(saved.cfg)

@@ -8,6 +8,7 @@ A run directory holds (``FILES``; ``describe`` prints it):
   best.npz          the champion genome (``np.load(path, allow_pickle=False)``)
   best_history.npz  every genome that raised the best-so-far fitness
   summary.json      the champion judged on held-out starts (``quadstep.runs.judgement``)
+  init.npz          what a warm start began from (``quadstep.runs.warm``)
   fitness.png, fitness_spread.png, path.png, joint2.png   the plots
   best.mp4          a video of the champion
   checkpoints/      ckpt-GGGGGG.npz, the newest few (``quadstep.runs.checkpoint``)
@@ -49,6 +50,7 @@ METRICS = "metrics.csv"
 BEST = "best.npz"
 HISTORY = "best_history.npz"
 SUMMARY = "summary.json"
+INIT = "init.npz"
 VIDEO = "best.mp4"
 TENSORBOARD = "tensorboard"
 
@@ -59,6 +61,7 @@ FILES: dict[str, str] = {
     BEST: "the best genome",
     HISTORY: "every genome that raised the best so far",
     SUMMARY: "the best genome on held-out starts: success, distances",
+    INIT: "what a warm start (init_from) began from",
     "fitness.png": "fitness per generation",
     "fitness_spread.png": "the population's fitness spread per generation",
     "path.png": "torso paths from held-out starts, from above",
@@ -474,6 +477,26 @@ def finite_genome(g: np.ndarray, what: str) -> np.ndarray:
             f"{what}: holds weights that are not finite float32 numbers (NaN, inf or beyond 3.4e38)"
         )
     return g32
+
+
+def write_init(out: Path, genomes: np.ndarray) -> None:
+    """init.npz: the genomes a warm start's generation 0 was made of ((P, G) or (G,))."""
+    atomic.atomic_write(out / INIT, lambda fh: np.savez(fh, genomes=np.asarray(genomes, np.float32)))
+
+
+def read_init(out: Path, n_genes: int) -> np.ndarray:
+    """init.npz's genomes; RunError if it is missing or not of this network."""
+    try:
+        with np.load(out / INIT, allow_pickle=False) as z:
+            g = np.asarray(z["genomes"])
+    except (OSError, KeyError, ValueError) as e:
+        raise RunError(
+            f"{out / INIT} (what this warm-started run began from) is missing or damaged ({e}); "
+            "start the run again with overwrite=True"
+        ) from None
+    if g.shape[-1:] != (n_genes,) or g.ndim not in (1, 2):
+        raise RunError(f"{out / INIT} holds genomes of shape {g.shape}, not of {n_genes} weights")
+    return finite_genome(g, str(out / INIT))
 
 
 def read_best(out: Path, n_genes: int) -> Best | None:

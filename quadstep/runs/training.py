@@ -40,6 +40,7 @@ def train(
     argv: list[str] | None = None,
     started: float | None = None,
     cluster: distributed.Cluster | None = None,
+    init: str | Path | Run | None = None,
 ) -> Run | None:
     """Evolve a gait with ``cfg`` and ``seed``, write the run directory ``out``, return the run.
 
@@ -64,6 +65,9 @@ def train(
       cluster: run over several processes (``distributed.Cluster``; None: the layout
         ``srun`` or ``mpirun`` set, else one process). Every process calls ``train`` with the
         same arguments; process 0 writes ``out`` and logs, and n_devices counts per process.
+      init: warm-start a new run from another run (its directory, or a ``Run``): generation 0
+        is its last population, or its champion (``quadstep.runs.warm``); the network
+        (``ann``) must be this run's, the world and the rest of the config may differ.
 
     Returns:
       The finished ``Run`` (``quadstep.load(out)``); on a process other than 0, once process 0
@@ -96,7 +100,9 @@ def train(
             except RunError:
                 distributed.finished()  # every process refuses alike: none is lost to the others
                 raise
-            start = lifecycle.plan(setup, resume, overwrite, sys.argv if argv is None else argv, reporter)
+            start = lifecycle.plan(
+                setup, resume, overwrite, sys.argv if argv is None else argv, reporter, init
+            )
             if not start.finished:
                 evolving.run(setup, start, held, resume, plots, video, reporter)
         distributed.share("finished", True)  # the others wait here for process 0's last write

@@ -267,7 +267,7 @@ def write_table(rows: Sequence[dict[str, Any]], out: Path, cfg: Config) -> None:
         both = sum(min(r["robust_mjx"], r["robust_native"]) >= cfg.success.rate for r in robust)
         lines.append(
             f"On the larger held-out set ({cfg.success.robust_starts} starts of their own): {both} of "
-            f"{len(robust)} succeed in both engines; worst {min(min(r['robust_mjx'], r['robust_native']) for r in robust):.0%}."
+            f"{len(robust)} succeed in both engines; worst {min(min(r['robust_mjx'], r['robust_native']) for r in robust):.1%}."
         )
     if stops:
         lines.append(
