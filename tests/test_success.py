@@ -61,6 +61,6 @@ def test_the_larger_held_out_set_is_its_own_starts_judged_in_both_engines(tiny_r
     robust = rollout.run_starts(run.world, cfg, run.seed, "robust")
     held = rollout.run_starts(run.world, cfg, run.seed, "heldout")
     assert robust.qpos.shape[0] == 4 and not np.allclose(robust.qpos, held.qpos)
-    fig = judgement.robust_figures(run.world, cfg, run.seed, run.best_genome)
+    fig = judgement.robust_figures(run.world, cfg, run.seed, run.best_genome, run.engine("mjx"))
     assert fig["starts"] == 4 and 0 <= fig["success_mjx"] <= 1 and 0 <= fig["success_native"] <= 1
     assert fig["succeeded"] == (min(fig["success_mjx"], fig["success_native"]) >= cfg.success.rate)

@@ -24,9 +24,7 @@ def _other(cfg):
 def warm_run(tiny_run, tiny_cfg, tmp_path_factory):
     """tiny_run's population, two generations of another config."""
     out = tmp_path_factory.mktemp("warm") / "run"
-    run = qs.train(
-        _other(tiny_cfg), seed=5, out=out, init=tiny_run[0], plots=False, video=False, log="quiet"
-    )
+    run = qs.train(_other(tiny_cfg), seed=5, out=out, init=tiny_run[0], plots=False, video=False, log="quiet")
     return run
 
 

@@ -79,7 +79,7 @@ def final_evaluation(
         "heldout": heldout_figures(held, cfg.success.rate),
     }
     if cfg.success.robust_starts:
-        summary["robust"] = robust_figures(world, cfg, seed, best.genome)
+        summary["robust"] = robust_figures(world, cfg, seed, best.genome, an)
     pick = int(np.argmax(held.success)) if held.success.any() else 0
     if metrics:
         _plots(an, held, pick, metrics, out)
@@ -125,15 +125,21 @@ def heldout_figures(held: Evaluation, rate: float) -> dict[str, Any]:
     }
 
 
-def robust_figures(world: World, cfg: Config, seed: int, genome: np.ndarray) -> dict[str, Any]:
+def robust_figures(
+    world: World, cfg: Config, seed: int, genome: np.ndarray, an: MJXEngine | None = None
+) -> dict[str, Any]:
     """summary.json's "robust": the genome from the ``success.robust_starts`` starts of the
     larger held-out set, in MJX and in native MuJoCo (summaries only); "succeeded" when both
-    reach ``success.rate``."""
+    reach ``success.rate``.  an: an MJX recording engine to use where it holds that many
+    starts (no second compile); else one of that size is built."""
     starts = rollout.run_starts(world, cfg, seed, "robust")
     n = cfg.success.robust_starts
+    mjx = an if an is not None and an.starts >= n else engines.make(world, cfg, 1, n, name="mjx")
     rates = {
-        name: float(engines.make(world, cfg, 1, n, name=name).evaluate(genome, starts).success.mean())
-        for name in engines.NAMES
+        "mjx": float(mjx.evaluate(genome, starts).success.mean()),
+        "native": float(
+            engines.make(world, cfg, 1, n, name="native").evaluate(genome, starts).success.mean()
+        ),
     }
     return {
         "starts": n,
@@ -247,7 +253,7 @@ def judge(run: Run, native: bool = True) -> Judgement:
     if run.cfg.success.robust_starts:
         saved = (run.summary or {}).get("robust")
         if not (saved and saved.get("starts") == run.cfg.success.robust_starts):
-            saved = robust_figures(run.world, run.cfg, run.seed, run.best_genome)
+            saved = robust_figures(run.world, run.cfg, run.seed, run.best_genome, an)
         row.update(robust_mjx=saved["success_mjx"], robust_native=saved["success_native"])
     row["first_success_generation"] = first_success_generation(run, an, starts)
     orders = [o for o, good in zip(held.climb_orders(), ok, strict=True) if good]
