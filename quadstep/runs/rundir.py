@@ -442,29 +442,31 @@ def write_best(out: Path, best: Best, seed: int) -> None:
     )
 
 
-def read_genome(path: str | Path, n_genes: int) -> np.ndarray:
-    """A genome (n_genes,) float32 from .npz (key "genome", as best.npz) or .npy; RunError if not."""
+def read_genome(path: str | Path, n_genes: int, what: str | None = None) -> np.ndarray:
+    """A genome (n_genes,) float32 from .npz (key "genome", as best.npz) or .npy; RunError if not,
+    its message naming the file as ``what`` (default ``genome=PATH``, the argument given)."""
     path = Path(path)
+    what = what or f"genome={path}"
     if not path.is_file():
-        raise RunError(f"genome={path}: no such file")
+        raise RunError(f"{what}: no such file")
     try:
         if path.suffix.lower() == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 if "genome" not in z:
-                    raise RunError(f"genome={path}: no array named 'genome' in it (has {', '.join(z)})")
+                    raise RunError(f"{what}: no array named 'genome' in it (has {', '.join(z)})")
                 g = np.asarray(z["genome"])
         else:
             g = np.asarray(np.load(path, allow_pickle=False))
     except RunError:
         raise
     except Exception as e:
-        raise RunError(f"genome={path}: not a .npz or .npy genome ({e})") from None
+        raise RunError(f"{what}: not a .npz or .npy genome ({e})") from None
     if g.shape != (n_genes,) or not np.issubdtype(g.dtype, np.floating):
         raise RunError(
-            f"genome={path}: has shape {g.shape} ({g.dtype}); this run's network needs {n_genes} floats "
+            f"{what}: has shape {g.shape} ({g.dtype}); this run's network needs {n_genes} floats "
             "(was it saved with another ann.hidden?)"
         )
-    return finite_genome(g, f"genome={path}")
+    return finite_genome(g, what)
 
 
 def finite_genome(g: np.ndarray, what: str) -> np.ndarray:
@@ -503,12 +505,11 @@ def read_best(out: Path, n_genes: int) -> Best | None:
     """best.npz, or None when the run has not written it yet."""
     if not (out / BEST).is_file():
         return None
-    try:
-        genome = read_genome(out / BEST, n_genes)
-    except RunError as e:  # the run's own file, not a genome= the caller gave
+    try:  # the run's own file, not a genome= the caller gave
+        genome = read_genome(out / BEST, n_genes, what=f"{out / BEST} (the run's champion)")
+    except RunError as e:
         raise RunError(
-            str(e).replace(f"genome={out / BEST}", f"{out / BEST} (the run's champion)", 1)
-            + "; the run directory is damaged or mixed: start the run again with overwrite=True"
+            f"{e}; the run directory is damaged or mixed: start the run again with overwrite=True"
         ) from None
     with np.load(out / BEST, allow_pickle=False) as z:
         get = lambda k, d: z[k].item() if k in z else d  # noqa: E731
