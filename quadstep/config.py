@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from quadstep.errors import ConfigError
+from quadstep.evolve import curriculum as curriculum_mod
+from quadstep.evolve.curriculum import CurriculumConfig
 from quadstep.evolve.strategies import GAS, STRATEGIES, GAConfig, make_strategy
 from quadstep.model import world as world_mod
 from quadstep.model.ann import ANNConfig
@@ -47,6 +49,7 @@ class Config:
     ga: GAConfig = field(default_factory=GAConfig)
     success: SuccessConfig = field(default_factory=SuccessConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
     def replace(self, updates: dict[str, Any] | None = None, /, **dotted: Any) -> Config:
         """A copy with dotted-key updates: ``cfg.replace(**{"ga.population": 64})`` or
@@ -352,6 +355,22 @@ def _check_drawn_terrain(cfg: Config) -> None:
                 ) from None
 
 
+def _check_stages(cfg: Config) -> None:
+    """Every stage of a curriculum must make a world (the last, cfg's own, is checked above)."""
+    for stage in range(curriculum_mod.n_stages(cfg) - 1):
+        sc = curriculum_mod.stage_config(cfg, stage)
+        try:
+            world_mod.check(sc.world)
+            sc.rollout.check()
+            _check_drawn_terrain(sc)
+        except (ValueError, ConfigError) as e:
+            value = curriculum_mod.values(cfg)[stage]
+            raise ConfigError(
+                f"curriculum stage {stage} ({cfg.curriculum.key}={value!r}) makes no run: {e} "
+                "Change curriculum.stages."
+            ) from None
+
+
 def validate(cfg: Config) -> None:
     """Raise ConfigError for any value that cannot make a run."""
     check_values(cfg)
@@ -363,8 +382,10 @@ def validate(cfg: Config) -> None:
         _check_drawn_terrain(cfg)
         cfg.video.check()
         cfg.ann.check()
+        cfg.curriculum.check(cfg)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    _check_stages(cfg)
     steps = cfg.rollout.episode_seconds / cfg.world.timestep
     if steps > INT_MAX:
         raise ConfigError(

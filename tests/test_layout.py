@@ -14,6 +14,7 @@ LAYERS = (
     "model",
     "viz",
     "evolve.strategies",
+    "evolve.curriculum",
     "config",
     "engines",
     "evolve",

@@ -31,6 +31,7 @@ EASY = [
     "--set", "success.rate=0.25",
     "--set", "ga.stop_rate=0.25",
     "--set", "ga.confirm_starts=4",
+    "--set", "success.robust_starts=0",
     "--set", "world.step_x=0.31",
     "--set", "world.goal_x=0.9",
     "--set", "world.step_height_ratio=0.05",
@@ -87,7 +88,7 @@ def unstopped_rows():
     for _ in range(2):
         state, m = ev.block(None, state, np.int32(8))
         m = jax.device_get(m)
-        rows += [m.row(j) for j in range(len(m.generation))]
+        rows += [{**m.row(j), "stage": 0} for j in range(len(m.generation))]  # no curriculum: stage 0
     return rows
 
 

@@ -31,6 +31,7 @@ from quadstep import config as config_mod
 from quadstep import constants as C
 from quadstep import devices, distributed, engines
 from quadstep.errors import QuadstepError, RunError
+from quadstep.evolve import curriculum
 from quadstep.evolve import generation as evolve
 from quadstep.model import rollout
 from quadstep.model import world as world_mod
@@ -326,13 +327,13 @@ def deferred_signals(signums: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM))
             signal.signal(sig, h)
 
 
-def initial(s: Setup, start: Start) -> tuple[Any, Any]:
-    """(the mjx.Model or None, the state to start from), placed on the devices."""
+def initial(s: Setup, start: Start) -> Any:
+    """The state to start from, placed on the devices."""
     put = (lambda x: jax.device_put(x, s.replicated)) if s.replicated is not None else (lambda x: x)
     if distributed.process_count() > 1:  # process 0's state, as every process received it
-        return s.evolver.model(), put(jax.device_get(start.fresh))
+        return put(jax.device_get(start.fresh))
     state = evolve.strongly_typed(start.ckpt.state) if start.ckpt else start.fresh
-    return s.evolver.model(), put(state)
+    return put(state)
 
 
 class Progress:
@@ -350,6 +351,7 @@ class Progress:
         self.gen_walls: list[float] = []
         self.check_s = 0.0  # seconds in the until_success checks (not in wall_s)
         self.n = 0
+        self.stage = until_success.stage_at(s.cfg, metrics)  # the curriculum stage of the next block
 
     def record(self, m, wall: float, writer, validation: float | None = None) -> None:
         """Append the block's rows (metrics.csv, the history of best-so-far genomes);
@@ -363,6 +365,7 @@ class Progress:
             row = m.row(j)
             last = j == n - 1
             row.update(
+                stage=self.stage,
                 validation_success=round(validation, 4) if validation is not None and last else np.nan,
                 wall_s=round(per_gen, 4),
                 env_steps_per_s=round(self.steps_per_gen / per_gen),
@@ -370,7 +373,9 @@ class Progress:
             )
             if self.writes:
                 writer.writerow(row)
-            if row["best"] > (self.metrics[-1]["best_ever"] if self.metrics else -np.inf):
+            before = self.metrics[-1] if self.metrics else {}
+            same_stage = bool(before) and before.get("stage", 0) == self.stage  # a new stage: no record yet
+            if row["best"] > (before["best_ever"] if same_stage else -np.inf):
                 self.history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
             self.metrics.append(row)
         if self.writes:
@@ -412,12 +417,21 @@ class Progress:
         self.record(m, wall, writer, rate)
         if self.writes:
             fh.flush()
-        succeeded = bool(cfg.ga.until_success and until_success.reached(cfg, rate))
+        passed = until_success.passed(cfg, self.metrics)  # from the row, as a resume reads it
+        succeeded = until_success.stopped(cfg, self.metrics)  # passed at the curriculum's last stage
         signum = signalled()
-        self.save(state, force=bool(signum) or succeeded)
+        self.save(state, force=bool(signum) or passed)
         if self.writes:  # the first block is done: a run this one replaced goes for good
             rundir.drop_aside(self.s.out)
         self.report(log)
+        if passed and not succeeded:
+            stage, key, values = self.stage, cfg.curriculum.key, curriculum.values(cfg)
+            log(
+                f"curriculum stage {stage} ({key}={values[stage]}) passed from {rate:.0%} of the check's "
+                f"starts after generation {int(state.generation) - 1} "
+                f"({self.metrics[-1]['elapsed_s']:.0f} s from the start); stage {stage + 1} "
+                f"({key}={values[stage + 1]}) begins from the same population"
+            )
         if succeeded:
             sets = f"{cfg.ga.champion_starts} validation" + (
                 f" and {cfg.ga.confirm_starts} confirmation" if cfg.ga.confirm_starts else ""
@@ -462,6 +476,11 @@ def finish(s: Setup, meta: dict, state, metrics: list[dict], history: rundir.His
     )
     summary["champion"] = choice
     summary["until_success"] = success_figures(cfg, metrics)
+    if curriculum.enabled(cfg):
+        summary["curriculum"] = {
+            "key": cfg.curriculum.key,
+            "stages": until_success.stage_figures(cfg, metrics),
+        }
     if "error" in summary.get("video", {}):
         log(f"warning: {summary['video']['error']}")
     summary["run"] = {

@@ -101,13 +101,15 @@ METRIC_FIELDS = (
     "reached",
     "fallen",
     "unstable",
+    "stage",
     "validation_success",
     "wall_s",
     "env_steps_per_s",
     "elapsed_s",
 )
 """metrics.csv's columns: ``evolve.GenMetrics`` (fitness E of the population, aggregated
-over starts as ``rollout.aggregate`` says); validation_success, on a block's last row when
+over starts as ``rollout.aggregate`` says); stage, the generation's curriculum stage
+(``quadstep.evolve.curriculum``; 0 without one); validation_success, on a block's last row when
 ``ga.until_success`` is on (NaN otherwise), the highest success rate of the champion
 candidates from the validation starts (``quadstep.runs.until_success``; with
 ``ga.check_first_starts``, a candidate that could no longer pass is rated on the first

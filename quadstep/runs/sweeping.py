@@ -144,6 +144,12 @@ def _runs(cfgs, seeds, outs) -> tuple[list, list[int], list[Path]]:
         raise RunError(f"{len(outs)} outs for {len(seeds)} runs: give one run directory per run")
     if len({o.resolve() for o in outs}) < len(outs):
         raise RunError(f"outs={[str(o) for o in outs]}: two runs would share a run directory")
+    if cfgs[0].curriculum.key:
+        raise ConfigError(
+            f"curriculum.key={cfgs[0].curriculum.key!r}: a sweep's runs share one compiled world, so "
+            "a curriculum (which changes the world stage by stage) runs with python -m quadstep.train, "
+            "one run per seed; leave curriculum.key empty in a sweep"
+        )
     first = config_mod.to_dict(cfgs[0])
     for i, c in enumerate(cfgs[1:], 1):
         config_mod.validate(c)
@@ -190,9 +196,8 @@ def _run_log(reporter: progress.Reporter, s) -> progress.Reporter:
 def _run(setups, starts, logs, held, resume, plots, video, reporter, compact) -> None:
     """Compile the runs' block, write each run's first files, evolve them together, finish each."""
     cfg = setups[0].cfg
-    initial = [lifecycle.initial(s, st) for s, st in zip(setups, starts, strict=True)]
-    mx = initial[0][0]
-    states = [st for _, st in initial]
+    states = [lifecycle.initial(s, st) for s, st in zip(setups, starts, strict=True)]
+    mx = setups[0].evolver.model()
     live = [int(st.generation) < cfg.ga.generations and not start.stopped
             for st, start in zip(states, starts, strict=True)]  # fmt: skip
     batch = None

@@ -45,6 +45,7 @@ import jax
 import numpy as np
 
 from quadstep import engines
+from quadstep.evolve import curriculum
 from quadstep.evolve import generation as evolve
 from quadstep.model import rollout
 
@@ -161,10 +162,52 @@ def _unique(genomes: np.ndarray) -> list[np.ndarray]:
     return list(out.values())
 
 
-def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
-    """Whether a run with these metrics.csv rows stopped at success: until_success is on and
-    its last row's validation_success (the block's check rate) reached ``ga.stop_rate``."""
+def passed(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
+    """Whether the last of these metrics.csv rows holds a passed check: until_success is on
+    and its validation_success (the block's check rate) reached ``ga.stop_rate``."""
     if not cfg.ga.until_success or not metrics:
         return False
     rate = metrics[-1].get("validation_success", "")
     return isinstance(rate, int | float) and not np.isnan(rate) and reached(cfg, rate)
+
+
+def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
+    """Whether a run with these metrics.csv rows stopped at success: its last row's check
+    passed (``passed``), at the last stage of its curriculum (``quadstep.evolve.curriculum``)."""
+    return passed(cfg, metrics) and _stage(metrics[-1]) == curriculum.n_stages(cfg) - 1
+
+
+def stage_at(cfg: Config, metrics: list[dict[str, Any]]) -> int:
+    """The curriculum stage (0-based) of the generation after these metrics rows: the last
+    row's (0 without a curriculum, and for rows of before curricula), one up where that
+    row's check passed below the last stage."""
+    if not metrics:
+        return 0
+    stage = _stage(metrics[-1])
+    return stage + 1 if stage < curriculum.n_stages(cfg) - 1 and passed(cfg, metrics) else stage
+
+
+def stage_figures(cfg: Config, metrics: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """summary.json's "curriculum": per stage reached, its value of ``curriculum.key``, its
+    first and last generation, whether its check passed, and the elapsed_s of its last row
+    (for a passed stage: its time to success, from the command's start)."""
+    values = curriculum.values(cfg)
+    out = []
+    for stage, value in enumerate(values):
+        rows = [r for r in metrics if _stage(r) == stage]
+        if not rows:
+            break
+        out.append({
+            "stage": stage,
+            "value": value,
+            "from_generation": int(rows[0]["generation"]),
+            "to_generation": int(rows[-1]["generation"]),
+            "passed": passed(cfg, rows),
+            "elapsed_s": float(rows[-1]["elapsed_s"]),
+        })  # fmt: skip
+    return out
+
+
+def _stage(row: dict[str, Any]) -> int:
+    stage = row.get("stage", 0)
+    return int(stage) if isinstance(stage, int | float) and stage == stage else 0
