@@ -24,7 +24,7 @@ def _rows(m, n0=0):
     for j in range(n):
         row = m.row(j)
         # as training writes them; a validation rate on the block's last row (finite: NaN != NaN)
-        row.update(validation_success=0.25 * (j == n - 1), wall_s=0.125 + j, env_steps_per_s=1000 + n0 + j,
+        row.update(stage=0, validation_success=0.25 * (j == n - 1), wall_s=0.125 + j, env_steps_per_s=1000 + n0 + j,
                    elapsed_s=1.5 + n0 + j)  # fmt: skip
         rows.append(row)
     return rows

@@ -56,6 +56,12 @@ DRAWN = {
 SENSING = "pitch,contacts,ground_ahead"
 STRONG = {"world.servo_force": 10.0}  # is torque the limit? the same motors, twice the torque
 
+
+def _climb(key: str, stages: str) -> dict[str, str]:
+    """A curriculum (``quadstep.evolve.curriculum``): ``key`` at each of ``stages``, then the case's own."""
+    return {"curriculum.key": key, "curriculum.stages": stages}
+
+
 HEIGHTS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 """Step heights (x leg B) every champion is judged on."""
 
@@ -88,6 +94,15 @@ CASES = (
     Case("h0.50_servo10", "leg B / 2, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.5, **STRONG}),
     Case("stairs3_servo10", "the three stairs, servos of +-10 N m", {**STAIRS, **STRONG}),
     Case("slope10_servo10", "the slope then the step, servos of +-10 N m", {**SLOPE, **STRONG}),
+    Case("h0.25_servo10", "the paper's step, servos of +-10 N m", STRONG),
+    Case("h0.50_curriculum_servo10", "leg B / 2 after steps of 0.25, 0.35, 0.45 leg B, +-10 N m",
+         {"world.step_height_ratio": 0.5, **STRONG, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}),
+    Case("stairs3_curriculum_servo10", "the three stairs after one, then two, +-10 N m",
+         {**STAIRS, **STRONG, **_climb("world.stairs", "1,2")}),
+    Case("slope10_curriculum_servo10", "the slope then the step after slopes of 3 and 6 deg, +-10 N m",
+         {**SLOPE, **STRONG, **_climb("world.slope_deg", "3,6")}),
+    Case("generalist_curriculum_servo10", "the generalist, its range's top at 0.25, then 0.35, then 0.45, +-10 N m",
+         {**DRAWN, **STRONG, **_climb("rollout.height_max", "0.25,0.35")}),
 )  # fmt: skip
 
 
