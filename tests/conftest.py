@@ -38,6 +38,28 @@ TINY_SETS = [arg for k, v in TINY.items() for arg in ("--set", f"{k}={v}")]
 """TINY as the CLI's ``--set`` arguments."""
 
 
+HEAVY_FIRST = (
+    "test_bench.py",
+    "test_faults.py",
+    "test_until_success.py",
+    "test_curriculum.py",
+    "test_distributed.py",
+    "test_notebooks.py",
+    "test_terrain.py",
+    "test_engines.py",
+    "test_bad_input.py",
+    "test_train_cli.py",
+)
+"""The files of a minute or more, run first: pytest-xdist hands each worker a whole file
+(``--dist loadfile``) as it becomes free, so the long ones first let the two workers
+finish together."""
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+
+
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
     """A persistent compilation cache shared by the CLI subprocesses of this session (and by
@@ -149,3 +171,44 @@ def tiny_run(tmp_path_factory, cache_dir):
     )
     assert p.returncode == 0, p.stdout + p.stderr
     return out, p
+
+
+# ----------------------------------------------------------------------------- helpers the test files share
+
+
+def snapshot(d):
+    """Every file under directory d, by its relative path, with its bytes: what a refused
+    command must leave as it was."""
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on (for a multi-process run's coordinator)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def in_process(main, args, capsys):
+    """A command line's ``main(args)`` run in this process (no jax start-up), as a
+    CompletedProcess: its exit code (argparse's SystemExit too), stdout and stderr."""
+    import subprocess
+
+    capsys.readouterr()
+    try:
+        rc = main(list(args))
+    except SystemExit as e:  # argparse refused a flag's value (one line, as the rest)
+        rc = e.code
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(list(args), rc, out, err)
+
+
+def assert_one_error_line(rc, err, *fragments):
+    """A refusal: exit 2 and one ``error:`` line holding every fragment."""
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])

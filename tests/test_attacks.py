@@ -7,7 +7,6 @@ Each probe ends in one ``error:`` line (exit 2) or a ``QuadstepError`` that says
 
 import json
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -15,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import TINY_TRAIN, run_cli
+from conftest import free_port as _port
+from conftest import in_process as _in_process
 
 import quadstep as qs
 from quadstep import distributed
@@ -28,17 +29,6 @@ def _one_error(p: subprocess.CompletedProcess, code: int = 2) -> str:
     lines = p.stderr.strip().splitlines()
     assert p.returncode == code and len(lines) == 1 and lines[0].startswith("error: "), p.stdout + p.stderr
     return lines[0]
-
-
-def _in_process(main, args: list[str], capsys) -> subprocess.CompletedProcess:
-    """A command line's ``main`` run here (no jax start-up), as a CompletedProcess."""
-    capsys.readouterr()
-    try:
-        rc = main(args)
-    except SystemExit as e:  # argparse refused a value
-        rc = e.code
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(args, rc, out, err)
 
 
 @pytest.fixture
@@ -83,12 +73,6 @@ def test_a_seed_range_beyond_32_bits_or_too_long_is_refused_before_it_is_built(t
     p = _in_process(sweep.main, ["--seeds", "0-4000000000", "--out", str(tmp_path / "s")], capsys)
     assert "4000000001 seeds, a run each; give at most 100000" in _one_error(p)
     assert not (tmp_path / "s").exists()
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_a_lone_process_whose_peers_never_start_stops_with_one_line(tmp_path, cache_dir):

@@ -20,7 +20,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import pytest
-from conftest import TINY_SETS, TINY_TRAIN
+from conftest import TINY_SETS, TINY_TRAIN, in_process
+from conftest import assert_one_error_line as _assert_refused
+from conftest import snapshot as _snapshot
 
 from quadstep import config
 from quadstep.cli import train  # the command line under test
@@ -37,24 +39,8 @@ TINY = [
 
 
 def _main(args, capsys) -> tuple[int, str]:
-    capsys.readouterr()
-    try:
-        rc = train.main([*args])
-    except SystemExit as e:  # argparse refused a flag's value (one line, as the rest)
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
-def _snapshot(d: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
-
-
-def _assert_refused(rc: int, err: str, *fragments: str):
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    for f in fragments:
-        assert f in lines[0], (f, lines[0])
+    p = in_process(train.main, args, capsys)
+    return p.returncode, p.stderr
 
 
 # ----------------------------------------------------------------------------- config, world, strategy

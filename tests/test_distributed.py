@@ -13,18 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import TINY_SETS, TINY_TRAIN, run_cli
+from conftest import free_port as _port
 
 from quadstep import distributed
 
 ROOT = Path(__file__).resolve().parent.parent
 WALL = ("wall_s", "env_steps_per_s", "elapsed_s")
 FITNESS_COLUMNS = ("best", "mean", "std", "worst", "q25", "median", "q75", "best_ever", "best_final_distance")
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _launch(args: list[list[str]], cache_dir: str) -> list[subprocess.Popen]:

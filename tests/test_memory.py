@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, assert_one_error_line, in_process, snapshot
 
 import quadstep as qs
 from quadstep.cli import train  # the command line under test
@@ -62,16 +62,18 @@ def test_a_compiled_program_larger_than_the_machine_is_refused():
 def _copy(run, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(run, out)
-    return out, {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    return out, snapshot(out)
 
 
 def test_a_start_set_too_large_for_memory_is_refused_and_the_old_run_kept(tiny_run, tmp_path, capsys):
     out, before = _copy(tiny_run[0], tmp_path)
-    capsys.readouterr()
-    rc = train.main([*TINY_TRAIN, "--set", "ga.champion_starts=100000000", "--overwrite", "--out", str(out)])
-    err = capsys.readouterr().err
-    assert rc == 2 and err.startswith("error:") and "ga.champion_starts" in err and err.count("\n") == 1, err
-    assert {q: q.read_bytes() for q in sorted(out.rglob("*")) if q.is_file()} == before
+    p = in_process(
+        train.main,
+        [*TINY_TRAIN, "--set", "ga.champion_starts=100000000", "--overwrite", "--out", str(out)],
+        capsys,
+    )
+    assert_one_error_line(p.returncode, p.stderr, "ga.champion_starts")
+    assert snapshot(out) == before
 
 
 def test_a_block_longer_than_the_run_runs_the_run(tiny_cfg, tmp_path):

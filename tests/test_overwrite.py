@@ -9,14 +9,11 @@ from pathlib import Path
 
 import pytest
 from conftest import TINY, TINY_TRAIN
+from conftest import snapshot as _snapshot
 
 import quadstep as qs
 from quadstep.cli import train  # the command line under test
 from quadstep.runs import checkpoint, lifecycle, rundir
-
-
-def _snapshot(d: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
 def _fake_run(d: Path) -> Path:

@@ -13,28 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import TINY
+from conftest import assert_one_error_line as _refused
+from conftest import snapshot as _snapshot
 
 from quadstep import atomic
 from quadstep.cli import train  # the command line under test
 from quadstep.runs import checkpoint, rundir
 
 
-def _snapshot(d: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
-
-
 def _main(args, capsys) -> tuple[int, str]:
     capsys.readouterr()
     rc = train.main([*args, "--cache-dir", ""])
     return rc, capsys.readouterr().err
-
-
-def _refused(rc: int, err: str, *fragments: str) -> None:
-    assert rc == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    for f in fragments:
-        assert f in lines[0], (f, lines[0])
 
 
 @pytest.fixture

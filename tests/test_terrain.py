@@ -301,15 +301,23 @@ def test_the_study_finds_where_failures_fail_and_the_highest_climb():
     foot[2, 1, 0, 2] = 0.09  # episode 2 succeeds: not counted
     ctrl = np.zeros((b, t, 12), np.float32)
     ctrl[0, :2, 4] = 0.3  # a servo 0.3 rad off its target: kp 20 x 0.3 = 6 N m > 5, at its limit
+    pos = np.zeros((b, t, 3), np.float32)
+    pos[0, :, 0] = [0.0, 0.1, 0.3, 0.2, 0.2]  # episode 0's torso got to 0.3 m, episode 1's to 0.5 m
+    pos[1, 3, 0] = 0.5
     traj = rollout.Trajectory(**{f: np.zeros((b, t)) for f in rollout.Trajectory._fields})._replace(
-        foot_pos=foot, active=np.ones((b, t), bool), ctrl=ctrl, qpos_joints=np.zeros((b, t, 12), np.float32)
-    )
+        foot_pos=foot, active=np.ones((b, t), bool), ctrl=ctrl, qpos_joints=np.zeros((b, t, 12), np.float32),
+        pos=pos,
+    )  # fmt: skip
+    on_step = np.full((b, 4), -1)
+    on_step[1, :2] = 40  # episode 1: both front feet stood on the top, the hind feet never
     summary = rules.Summary(*[np.zeros(b, bool)] * len(rules.Summary._fields))._replace(
-        fallen=np.array([True, False, False])
+        fallen=np.array([True, False, False]), foot_on_step=on_step
     )
     got = study.limits(w, summary, traj, np.array([False, False, True]))
     assert got["front_foot_max_m"] == pytest.approx(0.06)  # the median of 8 and 4 cm
     assert got["servo_saturated"] == pytest.approx(2 / 10) and got["fallen"] == pytest.approx(0.5)
+    assert got["torso_x_max_m"] == pytest.approx(0.4)  # the median of 0.3 and 0.5 m
+    assert got["never_on_top"] == pytest.approx({"FL": 0.5, "FR": 0.5, "HL": 1.0, "HR": 1.0})
     assert study.limits(w, summary, traj, np.ones(b, bool))["front_foot_max_m"] is None
     rows = lambda ok: [{"height": h, "mjx": m, "native": m} for h, m in zip(study.HEIGHTS, ok, strict=False)]  # noqa: E731
     judged = {

@@ -33,16 +33,29 @@ def check_recording(cfg: Any, world: Any, what: str) -> None:
         )
 
 
+_EPISODE_BYTES: dict[int, tuple[Any, int, int]] = {}  # id(model) -> (model, native, MJX)
+
+
+def episode_bytes(world: Any) -> tuple[int, int]:
+    """(native, MJX) bytes of one episode's physics state in this world; measured once per
+    compiled model (MJX's by making its ``mjx.Data``), since a sweep checks every run's."""
+    m = world.model
+    hit = _EPISODE_BYTES.get(id(m))
+    if hit is None or hit[0] is not m:  # the model kept with its id: an id is reused only once it is gone
+        full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        native = 8 * (mujoco.mj_stateSize(m, full) + m.nsensordata + 3 * m.nsite + m.nu)
+        data = _mjx.make_data(m)
+        mjx = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
+        hit = _EPISODE_BYTES[id(m)] = (m, native, mjx)
+    return hit[1], hit[2]
+
+
 def memory_needs(cfg: Any, world: Any, engine: str) -> dict[str, int]:
     """Bytes each part of a run holds at its peak (an estimate, before anything is allocated):
     the generation (every episode's physics state a few times over, the population's genomes,
     the block's per-generation outputs), the end's MJX recording (every start set's episodes
     and their steps) and the native check of the champion candidates."""
-    m = world.model
-    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    native_episode = 8 * (mujoco.mj_stateSize(m, full) + m.nsensordata + 3 * m.nsite + m.nu)
-    data = _mjx.make_data(m)
-    mjx_episode = sum(x.nbytes for x in jax.tree.leaves(data) if hasattr(x, "nbytes"))
+    native_episode, mjx_episode = episode_bytes(world)
     per_episode = native_episode if engine == "native" else mjx_episode
     P, K, G = cfg.ga.population, cfg.rollout.n_starts, cfg.ann.n_genes
     starts = mjx_engine.default_starts(cfg)  # the recording serves every start set

@@ -15,7 +15,9 @@ starts, MJX and native).  Then every champion is judged again:
              its training range and outside it (``OUTSIDE``), in both engines
   limits     in the episodes that fail, where they fail: the highest a front foot rose
              before the step's face (leg reach), the share of control steps with a
-             servo at its torque limit (``forcerange``), and whether the torso tipped
+             servo at its torque limit (``forcerange``), whether the torso tipped, how
+             far it got (its furthest x: which face or stair) and which feet never
+             stood on the top
 
 Layout under ``out``: ``<case>/config.json`` and ``<case>/seed<N>/`` (run directories with
 ``outcome.json``), and ``judged.json``, every judgement above, kept per run.
@@ -39,6 +41,7 @@ from quadstep import engines
 from quadstep.errors import RunError
 from quadstep.model import rollout, success, terrain
 from quadstep.model import world as world_mod
+from quadstep.runs import rundir
 from quadstep.runs.run import load
 from quadstep.studies import strategies
 from quadstep.viz import video
@@ -162,7 +165,8 @@ def limits(world, summary, traj, ok: np.ndarray) -> dict[str, float | None]:
     """Where the failing episodes (``~ok``) of one height fail (module docstring)."""
     bad = ~ok
     if not bad.any():
-        return {"front_foot_max_m": None, "servo_saturated": None, "fallen": 0.0}
+        return {"front_foot_max_m": None, "servo_saturated": None, "fallen": 0.0, "torso_x_max_m": None,
+                "never_on_top": None}  # fmt: skip
     front = [C.LEGS.index(leg) for leg in ("FL", "FR")]
     foot = traj.foot_pos[bad][:, :, front]  # (b, T, 2, 3)
     before = foot[..., 0] < world.cfg.step_x  # a foot still in front of the face
@@ -173,10 +177,14 @@ def limits(world, summary, traj, ok: np.ndarray) -> dict[str, float | None]:
     force = np.abs(kp * (traj.ctrl[bad] - traj.qpos_joints[bad]))
     limit = world.model.actuator_forcerange[:, 1]
     saturated = (force >= 0.999 * limit).any(axis=-1) & traj.active[bad]
+    furthest = np.where(traj.active[bad], traj.pos[bad][..., 0], -np.inf).max(axis=1)
+    on_top = np.asarray(summary.foot_on_step)[bad] >= 0  # (b, 4): the foot stood on the top
     return {
         "front_foot_max_m": float(np.median(lift)),
         "servo_saturated": float(saturated.sum() / max(traj.active[bad].sum(), 1)),
         "fallen": float(np.asarray(summary.fallen)[bad].mean()),
+        "torso_x_max_m": float(np.median(furthest)),
+        "never_on_top": {leg: float(1 - on_top[:, i].mean()) for i, leg in enumerate(C.LEGS)},
     }
 
 
@@ -285,6 +293,57 @@ def table(judged: dict[str, Any], cases: list[Case]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def passed(j: dict[str, Any]) -> bool:
+    """A judged run meets its case's goal: >= 80 % of its held-out starts in both engines; a
+    generalist, of held-out (terrain, start) pairs inside its range."""
+    if "inside" in j:
+        return j["inside"]["mjx"] >= GOAL and j["inside"]["native"] >= GOAL
+    return j["outcome"]["heldout_mjx"] >= GOAL and j["outcome"]["heldout_native"] >= GOAL
+
+
+GOAL = 0.8
+"""The success a case's goal asks, in each engine (the paper's 80 %)."""
+
+
+def case_table(out: Path, judged: dict[str, Any], cases: list[Case]) -> str:
+    """Markdown, one row per case run: its servos, the seeds that meet its goal (``passed``),
+    each seed's success in both engines (a generalist's: inside its range), the median time
+    to success of those that passed and, for a curriculum, each seed's last stage reached."""
+    lines = [
+        "| case | terrain | servos | seeds passed | success per seed, MJX / native | median time to success | stages reached |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in cases:
+        keys = sorted(
+            (k for k in judged if k.split("/")[0] == c.name), key=lambda k: int(k.split("seed")[-1])
+        )
+        if not keys:
+            continue
+        cfg = case_config(c)
+        ok = [passed(judged[k]) for k in keys]
+        rates = []
+        for k in keys:
+            j = judged[k]
+            m, n = (j["inside"]["mjx"], j["inside"]["native"]) if "inside" in j else (
+                j["outcome"]["heldout_mjx"], j["outcome"]["heldout_native"])  # fmt: skip
+            rates.append(f"{_pct(m)} / {_pct(n)}")
+        times = [judged[k]["outcome"]["time_to_success_s"] for k, y in zip(keys, ok, strict=True) if y]
+        times = [t for t in times if t is not None]
+        stages = "–"
+        if cfg.curriculum.key:
+            reached = []
+            for k in keys:
+                figures = rundir.read_summary(out / k).get("curriculum", {}).get("stages", [])
+                top = [f for f in figures if f["passed"]]
+                reached.append(f"{top[-1]['value']:g}" if top else "none")
+            stages = f"{cfg.curriculum.key.split('.')[1]} passed: " + ", ".join(reached)
+        lines.append(
+            f"| `{c.name}` | {c.about} | ±{cfg.world.servo_force or 5:g} N·m | {sum(ok)} of {len(keys)} | "
+            f"{'; '.join(rates)} | {f'{np.median(times):.0f} s' if times else '–'} | {stages} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def generalist_table(judged: dict[str, Any]) -> str:
     """Markdown: the generalists on held-out drawn terrains inside and outside their range."""
     lines = [
@@ -306,14 +365,18 @@ def generalist_table(judged: dict[str, Any]) -> str:
 def limits_table(judged: dict[str, Any], key: str) -> str:
     """Markdown: where one run's failing episodes fail, per height."""
     lines = [
-        "| height (leg B) | success MJX | front foot's highest before the face (m) | step top (m) | servo at its limit | fell |",
-        "|---|---|---|---|---|---|",
+        "| height (leg B) | success MJX | front foot's highest before the face (m) | step top (m) | "
+        "servo at its limit | fell | torso's furthest x (m) | never on the top: FL / FR / HL / HR |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in judged[key]["heights"]:
         foot = "–" if r["front_foot_max_m"] is None else f"{r['front_foot_max_m']:.3f}"
+        x = r.get("torso_x_max_m")  # judgements made before it was measured lack it
+        legs = r.get("never_on_top")
         lines.append(
             f"| {r['height']:g} | {_pct(r['mjx'])} | {foot} | {r['step_top_m']:.3f} | "
-            f"{_pct(r['servo_saturated'])} | {_pct(r['fallen'])} |"
+            f"{_pct(r['servo_saturated'])} | {_pct(r['fallen'])} | {'–' if x is None else f'{x:.2f}'} | "
+            f"{'–' if not legs else ' / '.join(_pct(legs[leg]) for leg in C.LEGS)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -385,7 +448,7 @@ def highest_climb(judged: dict[str, Any]) -> tuple[str, float] | None:
     (0.8) of its held-out starts in both engines."""
     best = None
     for key, j in judged.items():
-        if key.split("/")[0] in ("stairs3", "slope10"):  # their heights are of their own kinds
+        if key.startswith(("stairs", "slope")):  # their heights are of their own kinds
             continue
         for r in j["heights"]:
             if r["mjx"] >= 0.8 and r["native"] >= 0.8 and (best is None or r["height"] > best[1]):
@@ -415,19 +478,21 @@ def report(out: Path, judged: dict[str, Any], cases: list[Case], gif: bool = Tru
     the slope's side views and (``gif``) ``out/highest_climb.gif``; return the markdown."""
     out.mkdir(parents=True, exist_ok=True)
     parts = [
-        "## Every champion on every step height (held-out success, MJX / native)\n",
+        "## Every case: the seeds that met its goal\n",
+        case_table(out, judged, cases),
+        "\n## Every champion on every step height (held-out success, MJX / native)\n",
         table(judged, cases),
     ]
     if any("inside" in j for j in judged.values()):
         parts += ["\n## The generalists on held-out drawn terrains\n", generalist_table(judged)]
     for key in sorted(judged):
-        if key.split("/")[0] in ("h0.25", "generalist"):
+        if key.split("/")[0] in ("h0.25", "generalist") or "curriculum" in key:
             parts += [f"\n## Where {key}'s failures fail\n", limits_table(judged, key)]
     if judged:
         plot_heights(judged, out / "terrain_heights.png")
         parts.append("\n![success against step height](terrain_heights.png)\n")
     for key in sorted(judged):
-        if key.split("/")[0] in ("stairs3", "slope10"):
+        if key.startswith(("stairs", "slope")):
             name = key.replace("/", "_") + ".png"
             plot_profile(load(out / key), out / name)
             parts.append(f"\n![{key}]({name})\n")
