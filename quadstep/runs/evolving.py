@@ -48,7 +48,7 @@ def run(s: Setup, start: Start, held: contextlib.ExitStack, resume: bool, plots:
     at = int(state.generation)
     to_go = at < s.cfg.ga.generations and not start.stopped
     index = until_success.stage_at(s.cfg, start.metrics)
-    if to_go and start.metrics and index != start.metrics[-1].get("stage", 0):
+    if to_go and start.metrics and index != until_success.row_stage(start.metrics[-1]):
         state = curriculum.restart(state)  # resumed where a stage had just passed
     stage = _stage(s, index, state, start, log) if to_go else None
     main = distributed.is_main()
@@ -145,9 +145,7 @@ def _evolve(
             index = until_success.stage_at(cfg, prog.metrics)
             if index != stage.index and int(state.generation) < cfg.ga.generations:
                 state = curriculum.restart(state)
-                t = time.perf_counter()
-                stage = _stage(s, index, state, start, log)
+                stage = _stage(s, index, state, start, log)  # its compile counted in compile_s
                 prog.stage = index
-                prog.check_s += time.perf_counter() - t  # the next stage's compile, outside wall_s
     start.meta["check_s"] = round(start.meta.get("check_s", 0.0) + prog.check_s, 2)  # resumed: both parts
     return state, prog.history, time.perf_counter() - t_run

@@ -374,7 +374,7 @@ class Progress:
             if self.writes:
                 writer.writerow(row)
             before = self.metrics[-1] if self.metrics else {}
-            same_stage = bool(before) and before.get("stage", 0) == self.stage  # a new stage: no record yet
+            same_stage = bool(before) and until_success.row_stage(before) == self.stage  # new: no record yet
             if row["best"] > (before["best_ever"] if same_stage else -np.inf):
                 self.history.append((row["generation"], np.asarray(m.best_genome[j]), row["best"]))
             self.metrics.append(row)

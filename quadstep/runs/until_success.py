@@ -174,7 +174,7 @@ def passed(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
 def stopped(cfg: Config, metrics: list[dict[str, Any]]) -> bool:
     """Whether a run with these metrics.csv rows stopped at success: its last row's check
     passed (``passed``), at the last stage of its curriculum (``quadstep.evolve.curriculum``)."""
-    return passed(cfg, metrics) and _stage(metrics[-1]) == curriculum.n_stages(cfg) - 1
+    return passed(cfg, metrics) and row_stage(metrics[-1]) == curriculum.n_stages(cfg) - 1
 
 
 def stage_at(cfg: Config, metrics: list[dict[str, Any]]) -> int:
@@ -183,7 +183,7 @@ def stage_at(cfg: Config, metrics: list[dict[str, Any]]) -> int:
     row's check passed below the last stage."""
     if not metrics:
         return 0
-    stage = _stage(metrics[-1])
+    stage = row_stage(metrics[-1])
     return stage + 1 if stage < curriculum.n_stages(cfg) - 1 and passed(cfg, metrics) else stage
 
 
@@ -194,7 +194,7 @@ def stage_figures(cfg: Config, metrics: list[dict[str, Any]]) -> list[dict[str, 
     values = curriculum.values(cfg)
     out = []
     for stage, value in enumerate(values):
-        rows = [r for r in metrics if _stage(r) == stage]
+        rows = [r for r in metrics if row_stage(r) == stage]
         if not rows:
             break
         out.append({
@@ -208,6 +208,8 @@ def stage_figures(cfg: Config, metrics: list[dict[str, Any]]) -> list[dict[str, 
     return out
 
 
-def _stage(row: dict[str, Any]) -> int:
+def row_stage(row: dict[str, Any]) -> int:
+    """A metrics row's curriculum stage: 0 where it has none (a row of before curricula, or
+    NaN, as a checkpoint fills a column its older rows lack)."""
     stage = row.get("stage", 0)
     return int(stage) if isinstance(stage, int | float) and stage == stage else 0
