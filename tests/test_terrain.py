@@ -10,7 +10,7 @@ import pytest
 
 from quadstep import config, engines
 from quadstep import constants as C
-from quadstep.errors import ConfigError
+from quadstep.errors import ConfigError, RunError
 from quadstep.model import ann, controller, rollout, rules, success, terrain
 from quadstep.model import world as world_mod
 
@@ -345,3 +345,16 @@ def test_runs_share_a_terrain_judge_only_where_it_compiles_the_same():
     ):
         assert study.judge_key(_cfg(other)) != base, other
     assert len({base, study.judge_key(_cfg(STAIRS))}) == 2  # hashable: a dict's key
+
+
+def test_a_warm_case_starts_from_its_source_case_and_waits_for_it(tmp_path):
+    """A warm-started case runs its source's world and network without the source's
+    curriculum; named before its source has finished, it is refused and nothing is trained."""
+    from quadstep.studies import terrain as study
+
+    warm = study.case("h0.50_warm_servo15")
+    cfg, src = study.case_config(warm), study.case_config(study.case(warm.init))
+    assert cfg.world == src.world and cfg.ann == src.ann and not cfg.curriculum.key
+    with pytest.raises(RunError, match=f"train case {warm.init} on seed 0 first"):
+        study.train([warm], [0], tmp_path)
+    assert not (tmp_path / warm.name).exists()

@@ -233,8 +233,9 @@ def arm_config(a: Arm, setting: dict[str, Any] | None = None, budget: int = BUDG
     return cfg
 
 
-def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any]:
-    """Train (or keep) one run of the study and return its outcome (``outcome``)."""
+def train_one(cfg: Config, seed: int, run_dir: Path, log=print, init: Path | None = None) -> dict[str, Any]:
+    """Train (or keep) one run of the study and return its outcome (``outcome``); ``init``:
+    a run to warm-start from (``--init-from``)."""
     run_dir = Path(run_dir)
     cfg_file = run_dir.parent / "config.json"
     # before a finished run is kept: an arm whose setting changed (the default of 18
@@ -250,6 +251,8 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
     config_mod.save(cfg, cfg_file)
     cmd = [sys.executable, "-m", "quadstep.train", "--config", str(cfg_file), "--seed", str(seed),
            "--out", str(run_dir), "--overwrite", "--no-video", "--no-plots", "-q"]  # fmt: skip
+    if init is not None:
+        cmd += ["--init-from", str(init)]
     t0 = time.time()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.time() - t0
@@ -257,8 +260,10 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print) -> dict[str, Any
         raise RunError(f"{' '.join(cmd)} failed (exit {p.returncode}): {p.stderr.strip()[-400:]}")
     out = outcome(run_dir, wall)
     (run_dir / OUTCOME).write_text(json.dumps(out, indent=2) + "\n")
+    engines = [n for n, ok in (("MJX", out["succeeded"]), ("native", out["succeeded_native"])) if ok]
+    verdict = {2: "succeeded in both engines", 1: f"succeeded in {''.join(engines)} only", 0: "failed"}
     log(
-        f"{run_dir}: {'succeeded' if out['succeeded'] else 'failed'}"
+        f"{run_dir}: {verdict[len(engines)]}"
         f"{f' in {out["time_to_success_s"]:.0f} s' if out['time_to_success_s'] else ''} "
         f"(held-out {out['heldout_mjx']:.0%} MJX, {out['heldout_native']:.0%} native; wall {wall:.0f} s)"
     )

@@ -58,6 +58,7 @@ DRAWN = {
 }  # fmt: skip
 SENSING = "pitch,contacts,ground_ahead"
 STRONG = {"world.servo_force": 10.0}  # is torque the limit? the same motors, twice the torque
+STRONGER = {"world.servo_force": 15.0}  # does leg B / 2 still fail with three times the torque?
 
 
 def _climb(key: str, stages: str) -> dict[str, str]:
@@ -75,11 +76,13 @@ OUTSIDE = (0.45, 0.6)
 @dataclass(frozen=True)
 class Case:
     """A terrain and what is trained on it: name (its directory), about (the table's line),
-    updates (dotted keys over the default config)."""
+    updates (dotted keys over the default config), init (a case whose run of the same seed
+    this one warm-starts from; "": none)."""
 
     name: str
     about: str
     updates: dict[str, Any] = field(default_factory=dict)
+    init: str = ""
 
 
 CASES = (
@@ -100,6 +103,10 @@ CASES = (
     Case("h0.25_servo10", "the paper's step, servos of +-10 N m", STRONG),
     Case("h0.50_curriculum_servo10", "leg B / 2 after steps of 0.25, 0.35, 0.45 leg B, +-10 N m",
          {"world.step_height_ratio": 0.5, **STRONG, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}),
+    Case("h0.50_curriculum_servo15", "leg B / 2 after steps of 0.25, 0.35, 0.45 leg B, +-15 N m",
+         {"world.step_height_ratio": 0.5, **STRONGER, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}),
+    Case("h0.50_warm_servo15", "leg B / 2 from h0.50_curriculum_servo15's last population, +-15 N m",
+         {"world.step_height_ratio": 0.5, **STRONGER}, init="h0.50_curriculum_servo15"),
     Case("stairs3_curriculum_servo10", "the three stairs after one, then two, +-10 N m",
          {**STAIRS, **STRONG, **_climb("world.stairs", "1,2")}),
     Case("slope10_curriculum_servo10", "the slope then the step after slopes of 3 and 6 deg, +-10 N m",
@@ -124,10 +131,17 @@ def case_config(c: Case) -> Config:
 
 
 def train(cases: list[Case], seeds: list[int], out: Path, log=print) -> None:
-    """Train (or keep) every case's run of every seed (``strategies.train_one``)."""
+    """Train (or keep) every case's run of every seed (``strategies.train_one``), a seed's
+    cases in the order given: a warm-started case after the case it starts from."""
     for seed in seeds:
         for c in cases:
-            strategies.train_one(case_config(c), seed, out / c.name / f"seed{seed}", log=log)
+            init = out / c.init / f"seed{seed}" if c.init else None
+            if init is not None and not (init / strategies.OUTCOME).is_file():
+                raise RunError(
+                    f"case {c.name} starts from {init}, which has not finished: train case "
+                    f"{c.init} on seed {seed} first (name it before {c.name} in --cases)"
+                )
+            strategies.train_one(case_config(c), seed, out / c.name / f"seed{seed}", log=log, init=init)
 
 
 def drawn_starts(run: Run, ratios: np.ndarray, face_x: float | None = None):
@@ -301,8 +315,8 @@ def passed(j: dict[str, Any]) -> bool:
     return j["outcome"]["heldout_mjx"] >= GOAL and j["outcome"]["heldout_native"] >= GOAL
 
 
-GOAL = 0.8
-"""The success a case's goal asks, in each engine (the paper's 80 %)."""
+GOAL = success.SuccessConfig.rate
+"""The success a case's goal asks, in each engine: the default ``success.rate`` (the paper's 80 %)."""
 
 
 def case_table(out: Path, judged: dict[str, Any], cases: list[Case]) -> str:
@@ -395,7 +409,7 @@ def plot_heights(judged: dict[str, Any], path: Path) -> Path:
             style = dict(lw=2.2, color="tab:red")
         hs = [r["height"] for r in j["heights"]]
         ax.plot(hs, [r["mjx"] for r in j["heights"]], marker="o", ms=3, label=key, **style)
-    ax.axhline(0.8, color="0.5", ls=":", lw=1)
+    ax.axhline(GOAL, color="0.5", ls=":", lw=1)
     ax.axvspan(
         DRAWN["rollout.height_min"],
         DRAWN["rollout.height_max"],
@@ -444,14 +458,14 @@ def plot_profile(run: Run, path: Path, n: int = 8) -> Path:
 
 
 def highest_climb(judged: dict[str, Any]) -> tuple[str, float] | None:
-    """(run, height): the highest step a run of the step kind climbs from >= success.rate
-    (0.8) of its held-out starts in both engines."""
+    """(run, height): the highest step a run of the step kind climbs from >= ``GOAL`` of its
+    held-out starts in both engines."""
     best = None
     for key, j in judged.items():
         if key.startswith(("stairs", "slope")):  # their heights are of their own kinds
             continue
         for r in j["heights"]:
-            if r["mjx"] >= 0.8 and r["native"] >= 0.8 and (best is None or r["height"] > best[1]):
+            if r["mjx"] >= GOAL and r["native"] >= GOAL and (best is None or r["height"] > best[1]):
                 best = (key, r["height"])
     return best
 
@@ -498,7 +512,9 @@ def report(out: Path, judged: dict[str, Any], cases: list[Case], gif: bool = Tru
             parts.append(f"\n![{key}]({name})\n")
     best = highest_climb(judged)
     if best:
-        parts.append(f"\nThe highest climb from >= 80 % in both engines: {best[0]} at {best[1]:g} x leg B.\n")
+        parts.append(
+            f"\nThe highest climb from >= {GOAL:.0%} in both engines: {best[0]} at {best[1]:g} x leg B.\n"
+        )
         if gif:
             climb_gif(out, best[0], best[1], out / "highest_climb.gif")
             parts.append("\n![the highest climb](highest_climb.gif)\n")
