@@ -260,10 +260,14 @@ def train_one(cfg: Config, seed: int, run_dir: Path, log=print, init: Path | Non
         raise RunError(f"{' '.join(cmd)} failed (exit {p.returncode}): {p.stderr.strip()[-400:]}")
     out = outcome(run_dir, wall)
     (run_dir / OUTCOME).write_text(json.dumps(out, indent=2) + "\n")
-    engines = [n for n, ok in (("MJX", out["succeeded"]), ("native", out["succeeded_native"])) if ok]
-    verdict = {2: "succeeded in both engines", 1: f"succeeded in {''.join(engines)} only", 0: "failed"}
+    verdict = {
+        (True, True): "succeeded in both engines",
+        (True, False): "succeeded in MJX only",
+        (False, True): "succeeded natively only",
+        (False, False): "failed",
+    }[out["succeeded"], out["succeeded_native"]]
     log(
-        f"{run_dir}: {verdict[len(engines)]}"
+        f"{run_dir}: {verdict}"
         f"{f' in {out["time_to_success_s"]:.0f} s' if out['time_to_success_s'] else ''} "
         f"(held-out {out['heldout_mjx']:.0%} MJX, {out['heldout_native']:.0%} native; wall {wall:.0f} s)"
     )

@@ -66,6 +66,10 @@ def _climb(key: str, stages: str) -> dict[str, str]:
     return {"curriculum.key": key, "curriculum.stages": stages}
 
 
+HALF = {"world.step_height_ratio": 0.5}  # the paper's "higher step": leg B / 2
+HALF_CLIMB = {**HALF, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}
+
+
 HEIGHTS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 """Step heights (x leg B) every champion is judged on."""
 
@@ -90,23 +94,23 @@ CASES = (
     Case("h0.10", "a step of 0.10 leg B", {"world.step_height_ratio": 0.1}),
     Case("h0.35", "a step of 0.35 leg B", {"world.step_height_ratio": 0.35}),
     Case("h0.45", "a step of 0.45 leg B", {"world.step_height_ratio": 0.45}),
-    Case("h0.50", "the paper's 'higher step': leg B / 2", {"world.step_height_ratio": 0.5}),
+    Case("h0.50", "the paper's 'higher step': leg B / 2", HALF),
     Case("h0.60", "a step of 0.60 leg B", {"world.step_height_ratio": 0.6}),
     Case("stairs3", "three stairs of 1/4 leg B each, 0.3 m runs", STAIRS),
     Case("slope10", "a 10 deg slope over 0.5 m, then the step of 1/4 leg B", SLOPE),
     Case("generalist", "steps of 0.1-0.45 leg B at 0.45-0.75 m, drawn per episode", DRAWN),
     Case("generalist_sensing", "the generalist with torso pitch, foot contacts, ground ahead", {**DRAWN, "ann.inputs": SENSING}),
     Case("h0.35_servo10", "a step of 0.35 leg B, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.35, **STRONG}),
-    Case("h0.50_servo10", "leg B / 2, servos of +-10 N m (twice the MJCF's)", {"world.step_height_ratio": 0.5, **STRONG}),
+    Case("h0.50_servo10", "leg B / 2, servos of +-10 N m (twice the MJCF's)", {**HALF, **STRONG}),
     Case("stairs3_servo10", "the three stairs, servos of +-10 N m", {**STAIRS, **STRONG}),
     Case("slope10_servo10", "the slope then the step, servos of +-10 N m", {**SLOPE, **STRONG}),
     Case("h0.25_servo10", "the paper's step, servos of +-10 N m", STRONG),
     Case("h0.50_curriculum_servo10", "leg B / 2 after steps of 0.25, 0.35, 0.45 leg B, +-10 N m",
-         {"world.step_height_ratio": 0.5, **STRONG, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}),
+         {**HALF_CLIMB, **STRONG}),
     Case("h0.50_curriculum_servo15", "leg B / 2 after steps of 0.25, 0.35, 0.45 leg B, +-15 N m",
-         {"world.step_height_ratio": 0.5, **STRONGER, **_climb("world.step_height_ratio", "0.25,0.35,0.45")}),
+         {**HALF_CLIMB, **STRONGER}),
     Case("h0.50_warm_servo15", "leg B / 2 from h0.50_curriculum_servo15's last population, +-15 N m",
-         {"world.step_height_ratio": 0.5, **STRONGER}, init="h0.50_curriculum_servo15"),
+         {**HALF, **STRONGER}, init="h0.50_curriculum_servo15"),
     Case("stairs3_curriculum_servo10", "the three stairs after one, then two, +-10 N m",
          {**STAIRS, **STRONG, **_climb("world.stairs", "1,2")}),
     Case("slope10_curriculum_servo10", "the slope then the step after slopes of 3 and 6 deg, +-10 N m",
